@@ -1,0 +1,41 @@
+"""nlosjax: differentiable JAX operators and solvers for non-line-of-sight imaging.
+
+The public names are loaded lazily (PEP 562), so that the JAX-free edges of the package
+(``nlosjax.device``) can be imported without importing JAX.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+__version__ = "0.1.0"
+
+_EXPORTS = {
+    "TimeAxis": "nlosjax.geometry",
+    "Scan": "nlosjax.geometry",
+    "VolumeGrid": "nlosjax.geometry",
+    "Measurement": "nlosjax.measurement",
+    "forward": "nlosjax.operators",
+    "backproject": "nlosjax.operators",
+    "backproject_data": "nlosjax.operators",
+    "reconstruct": "nlosjax.reconstruction",
+    "Reconstruction": "nlosjax.reconstruction",
+    "default_grid": "nlosjax.grids",
+    "reachable_bins": "nlosjax.grids",
+    "load": "nlosjax.io",
+    "save": "nlosjax.io",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'nlosjax' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(list(globals()) + list(_EXPORTS))

@@ -1,0 +1,89 @@
+"""Deriving a voxel grid from a capture, and the time bins a grid can reach."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .geometry import Scan, TimeAxis, VolumeGrid
+
+__all__ = ["default_grid", "reachable_bins"]
+
+
+def _pair_half_separation(scan: Scan) -> np.ndarray:
+    """Half the laser–sensor distance of every pair (m); factored for exhaustive scans."""
+    s = np.asarray(scan.sensor_points, dtype=np.float64)
+    if scan.kind == "confocal":
+        return np.zeros(len(s))
+    l = np.asarray(scan.laser_points, dtype=np.float64)
+    if scan.kind == "exhaustive":
+        return 0.5 * np.linalg.norm(l[:, None, :] - s[None, :, :], axis=-1).ravel()
+    return 0.5 * np.linalg.norm(l - s, axis=-1)
+
+
+def default_grid(scan: Scan, time: TimeAxis, *, voxel_size: float | None = None,
+                 max_shape=(128, 128, 128)) -> VolumeGrid:
+    """The part of the hidden space that the measured time window can reach.
+
+    Laterally the grid spans the scan's footprint (the bounding box of its wall points). In depth
+    it spans ``[z_min, z_max]`` where ``z_max`` is the deepest point any pair can see before the
+    window ends (``√((t_end/2)² − a²)`` for a pair of half-separation ``a``) and ``z_min`` the
+    shallowest depth at which the first bin can be reached below a pair (never closer to the
+    wall than half a bin). The voxel size is set by the bin width (``w/2``, one bin of
+    round-trip path) unless given, and coarsened per axis so that no axis exceeds
+    ``max_shape``.
+    """
+    pts = np.asarray(scan.all_points(), dtype=np.float64)
+    w, t0, t_end = (float(time.bin_width), float(time.t0), float(time.t_end))
+    a = _pair_half_separation(scan)
+    zmax_p = np.sqrt(np.maximum((t_end / 2) ** 2 - a**2, 0.0))
+    z_wall = float(pts[:, 2].max())
+    z_max = z_wall + float(zmax_p.max())
+    z_min_p = np.sqrt(np.maximum((t0 / 2) ** 2 - a**2, 0.0))
+    z_min = z_wall + max(float(z_min_p.min()), w / 2)
+    if not z_max > z_min:
+        raise ValueError(
+            f"time: the window [{t0:.4g}, {t_end:.4g}] m of path reaches no depth in front of "
+            "the wall; check TimeAxis.t0 and bin_width (metres of path)"
+        )
+    lo = np.array([pts[:, 0].min(), pts[:, 1].min(), z_min])
+    hi = np.array([pts[:, 0].max(), pts[:, 1].max(), z_max])
+    # a single line or point of scan points still gets a lateral extent of one voxel
+    h = w / 2 if voxel_size is None else float(voxel_size)
+    if not h > 0:
+        raise ValueError(f"voxel_size: expected a positive size in metres, got {voxel_size}")
+    for ax in (0, 1):
+        if hi[ax] - lo[ax] < h:
+            c = 0.5 * (lo[ax] + hi[ax])
+            lo[ax], hi[ax] = c - h / 2, c + h / 2
+    shape = tuple(int(min(max(1, np.ceil((hi[i] - lo[i]) / h)), max_shape[i])) for i in range(3))
+    return VolumeGrid(lo, hi, shape)
+
+
+def reachable_bins(scan: Scan, time: TimeAxis, grid: VolumeGrid) -> tuple[int, int]:
+    """Bins ``[start, stop)`` that some voxel of ``grid`` can reach (a conservative bound).
+
+    Uses the distance from every wall point to the grid box (lower bound of a leg) and to its
+    farthest corner (upper bound), so no reachable bin is dropped.
+    """
+    lo, hi = np.asarray(grid.lo, np.float64), np.asarray(grid.hi, np.float64)
+
+    def near_far(p):
+        near = np.linalg.norm(np.maximum(np.maximum(lo - p, p - hi), 0.0), axis=-1)
+        far = np.linalg.norm(np.maximum(np.abs(p - lo), np.abs(p - hi)), axis=-1)
+        return near, far
+
+    s_near, s_far = near_far(np.asarray(scan.sensor_points, np.float64))
+    if scan.kind == "confocal":
+        pmin, pmax = 2 * s_near.min(), 2 * s_far.max()
+    else:
+        l_near, l_far = near_far(np.asarray(scan.laser_points, np.float64))
+        if scan.kind == "exhaustive":
+            pmin, pmax = l_near.min() + s_near.min(), l_far.max() + s_far.max()
+        else:
+            pmin, pmax = (l_near + s_near).min(), (l_far + s_far).max()
+    w, t0 = float(time.bin_width), float(time.t0)
+    # linear interpolation reaches half a bin further on each side
+    start = int(np.clip(np.floor((pmin - t0) / w - 0.5), 0, time.n_bins))
+    stop = int(np.clip(np.ceil((pmax - t0) / w + 0.5) + 1, 0, time.n_bins))
+    return start, max(stop, start)
+

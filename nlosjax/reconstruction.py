@@ -1,0 +1,166 @@
+"""``nlosjax.reconstruct``: one verb for every reconstruction method.
+
+Methods register themselves with :func:`register_method`; each takes the (time-cropped)
+measurement, the grid and keyword options and returns ``(albedo, info)``. ``reconstruct`` adds
+the grid derivation, the time cropping, the timings and the options used to ``info``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import time as _time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import numpy as np
+
+from .filters import FILTERS, apply_filter
+from .geometry import VolumeGrid
+from .grids import default_grid, reachable_bins
+from .measurement import Measurement
+from .operators import backproject
+
+__all__ = ["Reconstruction", "reconstruct", "register_method", "METHODS"]
+
+METHODS: dict[str, Callable[..., tuple[Any, dict]]] = {}
+
+# modules that register further methods when imported (added as their issues land)
+METHOD_MODULES: tuple[str, ...] = ()
+
+
+def _load_methods():
+    import importlib
+
+    for name in METHOD_MODULES:
+        importlib.import_module(name)
+
+
+def register_method(name: str):
+    """Decorator registering ``fn(measurement, grid, **options) -> (albedo, info)``."""
+
+    def deco(fn):
+        METHODS[name] = fn
+        return fn
+
+    return deco
+
+
+@dataclasses.dataclass(frozen=True)
+class Reconstruction:
+    """Result of :func:`reconstruct`.
+
+    Attributes
+    ----------
+    albedo : (n_x, n_y, n_z) array
+    grid : VolumeGrid
+    info : dict
+        ``method``, ``options`` (every option used, defaults included), ``time_*_s`` timings
+        (seconds, wall clock, after ``block_until_ready``), ``time_bins`` (the bins kept), and
+        method-specific entries (iterations, residuals, convergence).
+    """
+
+    albedo: Any
+    grid: VolumeGrid
+    info: dict
+
+
+class _Timer:
+    def __init__(self):
+        self.times: dict[str, float] = {}
+
+    def __call__(self, name, fn, *args, **kw):
+        t0 = _time.perf_counter()
+        out = jax.block_until_ready(fn(*args, **kw))
+        self.times[f"time_{name}_s"] = self.times.get(f"time_{name}_s", 0.0) + (
+            _time.perf_counter() - t0
+        )
+        return out
+
+
+def _operator_options(falloff, interp, cosines, pair_chunk):
+    return dict(falloff=falloff, interp=interp, cosines=cosines, pair_chunk=pair_chunk)
+
+
+@register_method("bp")
+def _bp(meas, grid, *, falloff=False, interp="linear", cosines=False, pair_chunk=None,
+        timer=None):
+    """Backprojection ``Aᵀi`` (``falloff=False``: the alternative ``(A>0)ᵀi``, the default)."""
+    opts = _operator_options(falloff, interp, cosines, pair_chunk)
+    vol = timer("backprojection", backproject, meas, grid, **opts)
+    return vol, {"options": opts}
+
+
+@register_method("fbp")
+def _fbp(meas, grid, *, falloff=False, interp="linear", cosines=False, pair_chunk=None,
+         filter="laplacian", sigma=None, timer=None):
+    """Filtered backprojection: a named filter (``laplacian``, ``depth``, ``log``) after BP."""
+    if filter not in FILTERS:
+        raise ValueError(f"filter: expected one of {sorted(FILTERS)}, got {filter!r}")
+    opts = _operator_options(falloff, interp, cosines, pair_chunk)
+    vol = timer("backprojection", backproject, meas, grid, **opts)
+    fopts = {} if sigma is None else {"sigma": sigma}
+    if filter == "log" and sigma is None:
+        sigma = 2.0 * float(np.min(np.asarray(grid.voxel_size)))
+        fopts = {"sigma": sigma}
+    out = timer("filter", apply_filter, filter, vol, grid, **fopts)
+    return out, {"options": {**opts, "filter": filter, "sigma": sigma}}
+
+
+def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None, method: str = "fbp",
+                *, crop_time: bool = True, max_shape=(128, 128, 128), **options
+                ) -> Reconstruction:
+    """Reconstruct an albedo volume from a measurement.
+
+    Parameters
+    ----------
+    measurement : Measurement
+    grid : VolumeGrid, optional
+        Voxel grid. Derived from the data when omitted (:func:`nlosjax.grids.default_grid`:
+        the scan's lateral footprint, the depths the time window reaches, voxels of half a bin).
+    method : str
+        One of ``nlosjax.reconstruction.METHODS`` (``"bp"``, ``"fbp"``, and the methods of the
+        solver modules as they are imported).
+    crop_time : bool
+        Drop the time bins that no voxel of the grid can reach before reconstructing.
+    max_shape : tuple
+        Upper bound on the derived grid's shape.
+    **options
+        Method options (``falloff``, ``interp``, ``filter``, ...); unknown ones raise.
+
+    Returns
+    -------
+    Reconstruction
+    """
+    if not isinstance(measurement, Measurement):
+        raise ValueError(
+            f"measurement: expected a nlosjax.Measurement, got {type(measurement).__name__}"
+        )
+    _load_methods()
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {sorted(METHODS)}, got {method!r}")
+    fn = METHODS[method]
+    accepted = set(inspect.signature(fn).parameters) - {"meas", "grid", "timer"}
+    unknown = set(options) - accepted
+    if unknown:
+        raise ValueError(f"options: method {method!r} does not take {sorted(unknown)}; it takes "
+                         f"{sorted(accepted)}")
+    timer = _Timer()
+    t_start = _time.perf_counter()
+    derived = grid is None
+    if derived:
+        grid = default_grid(measurement.scan, measurement.time, max_shape=max_shape)
+    elif not isinstance(grid, VolumeGrid):
+        raise ValueError(f"grid: expected a nlosjax.VolumeGrid or None, got {type(grid).__name__}")
+    bins = (0, measurement.time.n_bins)
+    if crop_time:
+        bins = reachable_bins(measurement.scan, measurement.time, grid)
+        if bins[1] <= bins[0]:
+            raise ValueError("grid: no time bin of the measurement reaches this grid")
+        if bins != (0, measurement.time.n_bins):
+            measurement = measurement.crop_time(*bins)
+    albedo, info = fn(measurement, grid, timer=timer, **options)
+    info = {"method": method, "grid_derived": derived, "time_bins": bins, **info,
+            **timer.times, "time_total_s": _time.perf_counter() - t_start}
+    return Reconstruction(albedo=albedo, grid=grid, info=info)

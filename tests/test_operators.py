@@ -1,0 +1,290 @@
+"""Correctness of the voxel operators A (forward) and Aᵀ (backproject), float64."""
+
+from __future__ import annotations
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import nlosjax as nj
+from nlosjax.testing import check_adjoint, operator_pair
+
+RNG = np.random.default_rng(1234)
+TIME = nj.TimeAxis(0.05, 0.02, 90)
+GRID = nj.VolumeGrid([-0.3, -0.25, 0.15], [0.3, 0.25, 0.7], (6, 5, 7))
+
+
+def _wall(n, width=0.6, bumpy=True, seed=0):
+    rng = np.random.default_rng(seed)
+    pts = np.column_stack([rng.uniform(-width / 2, width / 2, (n, 2)),
+                           rng.uniform(-0.01, 0.01, n) if bumpy else np.zeros(n)])
+    normals = np.column_stack([rng.uniform(-0.3, 0.3, (n, 2)), np.ones(n)])
+    return pts, normals
+
+
+def make_scan(kind, seed=0):
+    pts, nrm = _wall(24, seed=seed)
+    if kind == "confocal":
+        return nj.Scan.confocal(pts[:10], nrm[:10])
+    if kind == "exhaustive":
+        return nj.Scan.exhaustive(pts[:4], pts[4:9], nrm[:4], nrm[4:9])
+    if kind == "single_laser":
+        return nj.Scan.single_laser(pts[0], pts[1:8], nrm[0], nrm[1:8])
+    if kind == "pairs":
+        return nj.Scan.pairs(pts[:9], pts[9:18], nrm[:9], nrm[9:18])
+    raise AssertionError(kind)
+
+
+KINDS = ["confocal", "exhaustive", "single_laser", "pairs"]
+
+
+@pytest.mark.parametrize("kind,falloff,interp,cosines",
+                         list(itertools.product(KINDS, [True, False], ["nearest", "linear"],
+                                                [False, True])))
+def test_adjoint_dot_product(kind, falloff, interp, cosines):
+    scan = make_scan(kind)
+    A, At = operator_pair(scan, TIME, GRID, falloff=falloff, interp=interp, cosines=cosines,
+                          pair_chunk=3)
+    err = check_adjoint(A, At, GRID.shape, (scan.n_pairs, TIME.n_bins), n_trials=2)
+    assert err <= 1e-10
+
+
+def test_adjoint_with_voxel_slabs():
+    scan = make_scan("exhaustive")
+    A, At = operator_pair(scan, TIME, GRID, falloff=True, interp="linear", voxel_chunk=4)
+    assert check_adjoint(A, At, GRID.shape, (scan.n_pairs, TIME.n_bins)) <= 1e-10
+
+
+def _one_voxel(ix, iy, iz):
+    rho = np.zeros(GRID.shape)
+    rho[ix, iy, iz] = 1.0
+    x = np.asarray(GRID.centers())[ix, iy, iz]
+    return rho, x
+
+
+def test_point_response_nearest_analytic():
+    scan = make_scan("pairs")
+    rho, x = _one_voxel(2, 3, 4)
+    out = np.asarray(nj.forward(scan, TIME, GRID, rho, falloff=True, interp="nearest"))
+    l, s = np.asarray(scan.lasers), np.asarray(scan.sensors)
+    dl, ds = np.linalg.norm(x - l, axis=1), np.linalg.norm(x - s, axis=1)
+    k = np.floor((dl + ds - float(TIME.t0)) / float(TIME.bin_width)).astype(int)
+    expected = np.zeros_like(out)
+    for p in range(scan.n_pairs):
+        if 0 <= k[p] < TIME.n_bins:
+            expected[p, k[p]] = 1.0 / (dl[p] ** 2 * ds[p] ** 2)
+    assert (k >= 0).all() and (k < TIME.n_bins).all()  # the test geometry stays inside the axis
+    np.testing.assert_allclose(out, expected, rtol=1e-12, atol=0)
+
+
+def test_point_response_off_axis_drops_out():
+    scan = make_scan("confocal")
+    rho, _ = _one_voxel(0, 0, 6)
+    short = nj.TimeAxis(0.0, 0.01, 5)  # the whole axis ends before the voxel's path
+    for interp in ("nearest", "linear"):
+        out = nj.forward(scan, short, GRID, rho, falloff=True, interp=interp)
+        assert float(jnp.abs(out).max()) == 0.0
+
+
+def test_linear_weights_sum_to_one_and_centroid_at_path():
+    scan = make_scan("exhaustive")
+    rho, x = _one_voxel(3, 1, 2)
+    out = np.asarray(nj.forward(scan, TIME, GRID, rho, falloff=False, interp="linear"))
+    l, s = np.asarray(scan.lasers), np.asarray(scan.sensors)
+    path = np.linalg.norm(x - l, axis=1) + np.linalg.norm(x - s, axis=1)
+    centers = np.asarray(TIME.centers())
+    np.testing.assert_allclose(out.sum(axis=1), 1.0, rtol=1e-12)
+    np.testing.assert_allclose(out @ centers, path, rtol=1e-12)
+    assert ((out > 0).sum(axis=1) <= 2).all()
+
+
+def test_linear_equals_nearest_on_bin_centres():
+    # a voxel whose paths fall on bin centres: linear puts everything in that bin
+    scan = nj.Scan.confocal(np.array([[0.0, 0.0, 0.0]]))
+    grid = nj.VolumeGrid([-0.05, -0.05, 0.2], [0.05, 0.05, 0.4], (1, 1, 1))
+    t = nj.TimeAxis(0.6 - 0.005, 0.01, 10)  # path 0.6 at the centre of bin 0
+    a = nj.forward(scan, t, grid, np.ones((1, 1, 1)), falloff=True, interp="linear")
+    b = nj.forward(scan, t, grid, np.ones((1, 1, 1)), falloff=True, interp="nearest")
+    np.testing.assert_allclose(a, b, atol=1e-12 * float(b.max()))
+    np.testing.assert_allclose(float(a[0, 0]), 1 / 0.3**4, rtol=1e-12)
+
+
+@pytest.mark.parametrize("cosines", [False, True])
+def test_reciprocity(cosines):
+    pts, nrm = _wall(12, seed=3)
+    a = nj.Scan.pairs(pts[:6], pts[6:], nrm[:6], nrm[6:])
+    b = nj.Scan.pairs(pts[6:], pts[:6], nrm[6:], nrm[:6])
+    rho = RNG.random(GRID.shape)
+    for interp in ("nearest", "linear"):
+        fa = nj.forward(a, TIME, GRID, rho, interp=interp, falloff=True, cosines=cosines)
+        fb = nj.forward(b, TIME, GRID, rho, interp=interp, falloff=True, cosines=cosines)
+        np.testing.assert_allclose(fa, fb, rtol=1e-12, atol=1e-12 * float(jnp.abs(fa).max()))
+
+
+@pytest.mark.parametrize("interp", ["nearest", "linear"])
+def test_confocal_equals_pairs_with_l_equal_s(interp):
+    scan = make_scan("confocal")
+    pairs = nj.Scan.pairs(scan.sensor_points, scan.sensor_points, scan.sensor_normals,
+                          scan.sensor_normals)
+    rho = RNG.random(GRID.shape)
+    y = RNG.random((scan.n_pairs, TIME.n_bins))
+    for cos in (False, True):
+        opts = dict(falloff=True, interp=interp, cosines=cos)
+        np.testing.assert_allclose(nj.forward(scan, TIME, GRID, rho, **opts),
+                                   nj.forward(pairs, TIME, GRID, rho, **opts), rtol=1e-11)
+        np.testing.assert_allclose(nj.backproject_data(scan, TIME, y, GRID, **opts),
+                                   nj.backproject_data(pairs, TIME, y, GRID, **opts), rtol=1e-11)
+
+
+@pytest.mark.parametrize("interp", ["nearest", "linear"])
+def test_exhaustive_equals_explicit_pairs(interp):
+    scan = make_scan("exhaustive")
+    pairs = scan.as_pairs()
+    assert pairs.n_pairs == scan.n_pairs == 20
+    # laser-major order: pair p = i * n_s + j
+    np.testing.assert_array_equal(np.asarray(pairs.lasers)[7], np.asarray(scan.laser_points)[1])
+    np.testing.assert_array_equal(np.asarray(pairs.sensors)[7], np.asarray(scan.sensor_points)[2])
+    rho = RNG.random(GRID.shape)
+    y = RNG.random((scan.n_pairs, TIME.n_bins))
+    opts = dict(falloff=True, interp=interp, cosines=True)
+    np.testing.assert_allclose(nj.forward(scan, TIME, GRID, rho, **opts),
+                               nj.forward(pairs, TIME, GRID, rho, **opts), rtol=1e-11)
+    np.testing.assert_allclose(nj.backproject_data(scan, TIME, y, GRID, **opts),
+                               nj.backproject_data(pairs, TIME, y, GRID, **opts), rtol=1e-11)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_results_independent_of_chunk_sizes(kind):
+    scan = make_scan(kind)
+    rho = RNG.random(GRID.shape)
+    y = RNG.random((scan.n_pairs, TIME.n_bins))
+    ref_f = nj.forward(scan, TIME, GRID, rho, interp="linear", pair_chunk=1)
+    ref_b = nj.backproject_data(scan, TIME, y, GRID, interp="linear", pair_chunk=1)
+    for pc, vc in [(2, None), (4, 2), (7, 3), (1, 5), (64, 1)]:
+        np.testing.assert_allclose(
+            nj.forward(scan, TIME, GRID, rho, interp="linear", pair_chunk=pc, voxel_chunk=vc),
+            ref_f, rtol=1e-12)
+        np.testing.assert_allclose(
+            nj.backproject_data(scan, TIME, y, GRID, interp="linear", pair_chunk=pc,
+                                voxel_chunk=vc),
+            ref_b, rtol=1e-12)
+
+
+def test_matches_dense_matrix_from_definition():
+    """A built entry by entry from CONVENTIONS.md equals the operator (nearest and linear)."""
+    scan = make_scan("pairs")
+    grid = nj.VolumeGrid([-0.2, -0.2, 0.2], [0.2, 0.2, 0.5], (3, 2, 4))
+    t = nj.TimeAxis(0.3, 0.05, 30)
+    X = np.asarray(grid.centers()).reshape(-1, 3)
+    l, s = np.asarray(scan.lasers), np.asarray(scan.sensors)
+    dl = np.linalg.norm(X[None] - l[:, None], axis=-1)
+    ds = np.linalg.norm(X[None] - s[:, None], axis=-1)
+    path, w = dl + ds, 1 / (dl**2 * ds**2)
+    centers = np.asarray(t.centers())
+    for interp in ("nearest", "linear"):
+        M = np.zeros((scan.n_pairs, t.n_bins, X.shape[0]))
+        for p, v in itertools.product(range(scan.n_pairs), range(X.shape[0])):
+            if interp == "nearest":
+                k = int(np.floor((path[p, v] - 0.3) / 0.05))
+                if 0 <= k < t.n_bins:
+                    M[p, k, v] = w[p, v]
+            else:
+                tri = np.maximum(0, 1 - np.abs(path[p, v] - centers) / 0.05)
+                M[p, :, v] = w[p, v] * tri
+        A = M.reshape(-1, X.shape[0])
+        rho = RNG.random(grid.shape)
+        np.testing.assert_allclose(
+            np.asarray(nj.forward(scan, t, grid, rho, interp=interp)).ravel(),
+            A @ rho.ravel(), rtol=1e-11, atol=1e-9)
+        y = RNG.random((scan.n_pairs, t.n_bins))
+        np.testing.assert_allclose(
+            np.asarray(nj.backproject_data(scan, t, y, grid, interp=interp)).ravel(),
+            A.T @ y.ravel(), rtol=1e-11)
+
+
+@pytest.mark.parametrize("kind", ["confocal", "exhaustive"])
+def test_grad_of_least_squares_is_backprojected_residual(kind):
+    scan = make_scan(kind)
+    rho = jnp.asarray(RNG.random(GRID.shape))
+    i_meas = jnp.asarray(RNG.random((scan.n_pairs, TIME.n_bins)))
+
+    def loss(r):
+        res = nj.forward(scan, TIME, GRID, r, interp="linear", falloff=True) - i_meas
+        return 0.5 * jnp.sum(res**2)
+
+    g = jax.grad(loss)(rho)
+    res = nj.forward(scan, TIME, GRID, rho, interp="linear") - i_meas
+    expected = nj.backproject_data(scan, TIME, res, GRID, interp="linear")
+    np.testing.assert_allclose(g, expected, rtol=1e-10, atol=1e-10 * float(jnp.abs(g).max()))
+
+
+def _fd(f, x, eps):
+    # the loss is piecewise smooth (kinks where a path crosses a bin centre): a small step
+    # keeps the chance that a kink falls inside it negligible
+    return (f(x + eps) - f(x - eps)) / (2 * eps)
+
+
+def test_grad_wrt_t0_and_scan_points_matches_finite_differences():
+    pts, nrm = _wall(6, seed=7, bumpy=False)
+    rho = jnp.asarray(RNG.random(GRID.shape))
+    y = jnp.asarray(RNG.random((6, TIME.n_bins)))
+
+    def loss_t0(t0):
+        t = nj.TimeAxis(t0, TIME.bin_width, TIME.n_bins)
+        out = nj.forward(nj.Scan.confocal(pts), t, GRID, rho, interp="linear")
+        return jnp.sum(out * y)
+
+    g = jax.grad(loss_t0)(0.05)
+    np.testing.assert_allclose(g, _fd(loss_t0, 0.05, 1e-8), rtol=1e-5)
+
+    def loss_pts(p):
+        out = nj.forward(nj.Scan.confocal(p), TIME, GRID, rho, interp="linear")
+        return jnp.sum(out * y)
+
+    gp = jax.grad(loss_pts)(jnp.asarray(pts))
+    for i, a in [(0, 0), (3, 1), (5, 2)]:
+        e = np.zeros_like(pts)
+        e[i, a] = 1.0
+        fd = (loss_pts(pts + 1e-8 * e) - loss_pts(pts - 1e-8 * e)) / 2e-8
+        np.testing.assert_allclose(gp[i, a], fd, rtol=1e-5)
+
+    # and through the backprojection, with respect to t0
+    meas_y = jnp.asarray(RNG.random((6, TIME.n_bins)))
+
+    def bp_t0(t0):
+        t = nj.TimeAxis(t0, TIME.bin_width, TIME.n_bins)
+        return jnp.sum(nj.backproject_data(nj.Scan.confocal(pts), t, meas_y, GRID) * rho)
+
+    np.testing.assert_allclose(jax.grad(bp_t0)(0.05), _fd(bp_t0, 0.05, 1e-8), rtol=1e-5)
+
+
+def test_jit_and_vmap():
+    scan = make_scan("pairs")
+    rhos = jnp.asarray(RNG.random((3,) + GRID.shape))
+    f = jax.jit(lambda r: nj.forward(scan, TIME, GRID, r, interp="nearest"))
+    batched = jax.vmap(f)(rhos)
+    for b in range(3):
+        np.testing.assert_allclose(batched[b], f(rhos[b]), rtol=1e-12)
+
+
+def test_dtypes_float32_default_float64_on_request():
+    scan = make_scan("confocal")
+    rho32 = np.ones(GRID.shape, np.float32)
+    assert nj.forward(scan, TIME, GRID, rho32).dtype == jnp.float32
+    assert nj.forward(scan, TIME, GRID, rho32, dtype="float64").dtype == jnp.float64
+    y = np.ones((scan.n_pairs, TIME.n_bins), np.float32)
+    out32 = nj.backproject_data(scan, TIME, y, GRID)
+    out64 = nj.backproject_data(scan, TIME, y, GRID, dtype=jnp.float64)
+    assert out32.dtype == jnp.float32
+    np.testing.assert_allclose(out32, out64, rtol=1e-4)
+
+
+def test_measurement_backproject_matches_raw():
+    scan = make_scan("exhaustive")
+    y = RNG.random((scan.n_pairs, TIME.n_bins))
+    m = nj.Measurement(scan, TIME, y)
+    np.testing.assert_array_equal(nj.backproject(m, GRID, falloff=False),
+                                  nj.backproject_data(scan, TIME, y, GRID, falloff=False))

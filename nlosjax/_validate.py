@@ -17,6 +17,17 @@ def is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
+def values(x):
+    """``x`` as a numpy array when it is concrete, else ``None``.
+
+    Value checks use numpy: a jnp operation on a concrete array inside ``jit`` is staged and
+    returns a tracer, which cannot be tested with ``if``.
+    """
+    if x is None or not is_concrete(x):
+        return None
+    return np.asarray(x)
+
+
 def as_float_array(x, name: str, dtype=None):
     """Convert ``x`` to a floating JAX array, refusing non-numeric input with a named error."""
     if isinstance(x, jax.Array | jax.core.Tracer):
@@ -50,8 +61,9 @@ def check_points(x, name: str):
 
 
 def check_finite(arr, name: str):
-    if is_concrete(arr) and not bool(jnp.all(jnp.isfinite(arr))):
-        n_bad = int(jnp.sum(~jnp.isfinite(arr)))
+    v = values(arr)
+    if v is not None and not bool(np.all(np.isfinite(v))):
+        n_bad = int(np.sum(~np.isfinite(v)))
         raise ValueError(f"{name}: contains {n_bad} non-finite value(s) (NaN or Inf)")
 
 
@@ -60,8 +72,9 @@ def check_scalar(x, name: str, positive: bool = False):
     if arr.ndim != 0:
         raise ValueError(f"{name}: expected a scalar, got shape {tuple(arr.shape)}")
     check_finite(arr, name)
-    if positive and is_concrete(arr) and not float(arr) > 0:
-        raise ValueError(f"{name}: expected a positive value, got {float(arr)}")
+    v = values(arr)
+    if positive and v is not None and not float(v) > 0:
+        raise ValueError(f"{name}: expected a positive value, got {float(v)}")
     return arr
 
 

@@ -72,16 +72,16 @@ def _check_normals(normals, n: int, name: str):
     if arr.shape != (n, 3):
         raise ValueError(f"{name}: expected shape ({n}, 3) or (3,), got {tuple(arr.shape)}")
     V.check_finite(arr, name)
-    norm = jnp.linalg.norm(arr, axis=-1, keepdims=True)
-    if V.is_concrete(arr):
-        if bool(jnp.any(norm == 0)):
+    v = V.values(arr)
+    if v is not None:
+        if bool(np.any(np.linalg.norm(v, axis=-1) == 0)):
             raise ValueError(f"{name}: contains a zero-length normal")
-        if bool(jnp.any(arr[:, 2] <= 0)):
+        if bool(np.any(v[:, 2] <= 0)):
             raise ValueError(
                 f"{name}: every wall normal must point into the hidden scene (positive z "
                 "component); the wall is in z = 0 with the scene at z > 0"
             )
-    return arr / norm
+    return arr / jnp.linalg.norm(arr, axis=-1, keepdims=True)
 
 
 class Scan(eqx.Module):
@@ -286,13 +286,14 @@ class VolumeGrid(eqx.Module):
                                  f"{tuple(v.shape)}")
             V.check_finite(v, name)
         self.shape = V.check_shape_tuple(shape, "VolumeGrid.shape", ndim=3)
-        if V.is_concrete(lo) and V.is_concrete(hi):
-            if bool(jnp.any(hi <= lo)):
-                raise ValueError(f"VolumeGrid: expected lo < hi on every axis, got lo={np.asarray(lo)}"
-                                 f", hi={np.asarray(hi)}")
-            if float(lo[2]) < 0:
+        lo_v, hi_v = V.values(lo), V.values(hi)
+        if lo_v is not None and hi_v is not None:
+            if bool(np.any(hi_v <= lo_v)):
+                raise ValueError(f"VolumeGrid: expected lo < hi on every axis, got lo={lo_v}"
+                                 f", hi={hi_v}")
+            if float(lo_v[2]) < 0:
                 raise ValueError(
-                    f"VolumeGrid.lo: z = {float(lo[2]):.4g} m lies behind the relay wall; the "
+                    f"VolumeGrid.lo: z = {float(lo_v[2]):.4g} m lies behind the relay wall; the "
                     "hidden volume must be at z >= 0 (wall in the plane z = 0)"
                 )
         self.lo = lo

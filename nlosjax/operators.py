@@ -342,10 +342,11 @@ def check_operator_inputs(scan, time, grid, *, falloff, interp, cosines, pair_ch
     if voxel_chunk is not None:
         V.check_positive_int(voxel_chunk, "voxel_chunk")
     # every voxel must be strictly in front of every wall point (falloff is singular on the wall)
-    pts = scan.all_points()
-    if V.is_concrete(pts) and V.is_concrete(grid.lo):
-        z_first = float(grid.lo[2] + 0.5 * grid.voxel_size[2])
-        z_wall = float(jnp.max(pts[:, 2]))
+    pts = [V.values(p) for p in (scan.sensor_points, scan.laser_points) if p is not None]
+    lo, hi = V.values(grid.lo), V.values(grid.hi)
+    if lo is not None and hi is not None and all(p is not None for p in pts):
+        z_first = float(lo[2] + 0.5 * (hi[2] - lo[2]) / grid.shape[2])
+        z_wall = max(float(p[:, 2].max()) for p in pts)
         if z_first <= z_wall:
             raise ValueError(
                 f"grid: the first voxel centres (z = {z_first:.4g} m) are not in front of the "

@@ -288,3 +288,22 @@ def test_measurement_backproject_matches_raw():
     m = nj.Measurement(scan, TIME, y)
     np.testing.assert_array_equal(nj.backproject(m, GRID, falloff=False),
                                   nj.backproject_data(scan, TIME, y, GRID, falloff=False))
+
+
+def test_operators_and_types_build_inside_jit():
+    """Geometry closed over or built from traced values inside jit (no value checks on tracers)."""
+    scan = make_scan("confocal")
+    rho = jnp.asarray(RNG.random(GRID.shape))
+    y = jnp.asarray(RNG.random((scan.n_pairs, TIME.n_bins)))
+
+    @jax.jit
+    def loss(t0, pts):
+        t = nj.TimeAxis(t0, TIME.bin_width, TIME.n_bins)
+        s = nj.Scan.confocal(pts, scan.sensor_normals)
+        g = nj.VolumeGrid(GRID.lo, GRID.hi, GRID.shape)
+        return jnp.sum(nj.forward(s, t, g, rho, interp="linear") * y)
+
+    g_t0, g_pts = jax.grad(loss, argnums=(0, 1))(jnp.asarray(0.05), scan.sensor_points)
+    assert np.isfinite(float(g_t0)) and np.all(np.isfinite(np.asarray(g_pts)))
+    ref = jnp.sum(nj.forward(scan, TIME, GRID, rho, interp="linear") * y)
+    np.testing.assert_allclose(loss(jnp.asarray(0.05), scan.sensor_points), ref, rtol=1e-12)

@@ -27,7 +27,7 @@ __all__ = ["Reconstruction", "reconstruct", "register_method", "METHODS"]
 METHODS: dict[str, Callable[..., tuple[Any, dict]]] = {}
 
 # modules that register further methods when imported (added as their issues land)
-METHOD_MODULES: tuple[str, ...] = ()
+METHOD_MODULES: tuple[str, ...] = ("nlosjax.deconv",)
 
 
 def _load_methods():

@@ -1,47 +1,8 @@
-"""Atomic file writes: write to a temporary file beside the target, then rename.
+"""Atomic file writes for the edges (re-exported from :mod:`nlosjax._atomic`).
 
 A crash or Ctrl-C part-way leaves either the old file or none, never a half-written one.
 """
 
-from __future__ import annotations
+from .._atomic import atomic_path, save_npz_atomic, write_hdf5_atomic, write_text_atomic
 
-import contextlib
-import os
-import tempfile
-from pathlib import Path
-
-__all__ = ["atomic_path", "write_hdf5_atomic", "write_text_atomic"]
-
-
-@contextlib.contextmanager
-def atomic_path(path, suffix: str | None = None):
-    """Yield a temporary path in the target's folder; rename it onto ``path`` on success."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or ".tmp",
-                               dir=path.parent)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
-def write_hdf5_atomic(path, datasets: dict, attrs: dict | None = None):
-    """Write ``datasets`` (name -> array) and root ``attrs`` to an HDF5 file atomically."""
-    import h5py
-
-    with atomic_path(path, suffix=".h5.tmp") as tmp:
-        with h5py.File(tmp, "w") as f:
-            for name, value in datasets.items():
-                f.create_dataset(name, data=value)
-            for key, value in (attrs or {}).items():
-                f.attrs[key] = value
-
-
-def write_text_atomic(path, text: str):
-    with atomic_path(path) as tmp:
-        Path(tmp).write_text(text)
+__all__ = ["atomic_path", "save_npz_atomic", "write_hdf5_atomic", "write_text_atomic"]

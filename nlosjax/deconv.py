@@ -1,0 +1,172 @@
+"""Least-squares reconstruction without priors (paper P1, P2).
+
+* ``gram-wiener``: one backprojection, then a Fourier-domain Wiener deconvolution with the Gram
+  kernel (``λ = 1/snr`` relative to ``max |f̂|²``);
+* ``gram-cg``: one backprojection, then CG (lineax) on the normal equations of P2,
+  ``GᵀG ρ = Gᵀ ρ_bp`` — every iteration one FFT pair each way, no backprojection;
+* ``full-cg``: CG on the normal equations of P1, ``AᵀA ρ = Aᵀ i``, one forward model and one
+  backprojection per iteration (the slow exact baseline).
+
+Both CG variants stop on the same rule (:func:`cg_normal`): the relative residual of their
+normal equations ``‖r‖₂ ≤ rtol · ‖rhs‖₂`` and a relative CG step below ``rtol``, or
+``max_steps``; ``info`` reports iterations, the final relative residual and whether the
+residual rule was met.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import optimistix as optx
+
+from .geometry import VolumeGrid
+from .gram import GramOperator
+from .kernels import Kernel, fitted_kernel, sampled_kernel
+from .measurement import Measurement
+from .operators import backproject, backproject_data, forward
+from .reconstruction import register_method
+
+__all__ = ["cg_normal", "gram_kernel", "wiener", "gram_cg", "full_cg"]
+
+
+def cg_normal(normal_op, rhs, *, rtol=1e-4, max_steps=50, x0=None):
+    """Solve ``N x = rhs`` for a symmetric PSD ``normal_op`` with lineax CG.
+
+    The stopping rule is the relative residual ``‖rhs − N x‖₂ ≤ rtol·‖rhs‖₂`` together with a
+    CG step ``‖Δx‖`` below ``rtol`` in the normalised solution space (lineax tests both). lineax
+    scales its tolerances per element, so the system is first normalised (``rhs/‖rhs‖``,
+    ``N/s`` with ``s`` the Rayleigh quotient of ``rhs``) and solved with ``atol = rtol``,
+    ``rtol = 0``: the residual test then reads exactly as above.
+
+    Returns ``(x, info)`` with ``iterations``, ``relative_residual`` (recomputed from ``x``, not
+    CG's recursive estimate), ``converged`` (the rule met within ``max_steps``).
+    """
+    tiny = jnp.finfo(rhs.dtype).tiny
+    bnorm = jnp.linalg.norm(rhs)
+    bsafe = jnp.where(bnorm > 0, bnorm, 1.0)
+    nb = normal_op(rhs)
+    bb = jnp.vdot(rhs, rhs)
+    scale = jnp.where(bb > tiny, jnp.vdot(rhs, nb) / jnp.where(bb > tiny, bb, 1.0), 1.0)
+    scale = jnp.where(scale > 0, scale, 1.0)
+    struct = jax.ShapeDtypeStruct(rhs.shape, rhs.dtype)
+    op = lx.FunctionLinearOperator(lambda v: normal_op(v) / scale, struct,
+                                   tags=lx.positive_semidefinite_tag)
+    solver = lx.CG(rtol=0.0, atol=rtol, norm=optx.two_norm, max_steps=max_steps)
+    options = {} if x0 is None else {"y0": x0 * scale / bsafe}
+    sol = lx.linear_solve(op, rhs / bsafe, solver, options=options, throw=False)
+    x = sol.value * bsafe / scale
+    rel = jnp.where(bnorm > 0, jnp.linalg.norm(rhs - normal_op(x)) / bsafe, 0.0)
+    return x, {"iterations": sol.stats["num_steps"], "relative_residual": rel,
+               "converged": rel <= rtol}
+
+
+def _info(d):
+    return {k: (bool(v) if k == "converged" else int(v) if k == "iterations" else float(v))
+            for k, v in d.items()}
+
+
+def gram_kernel(meas: Measurement, grid: VolumeGrid, kernel, *, falloff, interp,
+                kernel_options=None, pair_chunk=None) -> Kernel:
+    """Resolve ``kernel`` ("sampled", "fitted" or a :class:`Kernel`) for this geometry."""
+    if isinstance(kernel, Kernel):
+        return kernel
+    opts = dict(kernel_options or {})
+    if kernel == "sampled":
+        return sampled_kernel(meas.scan, meas.time, grid, falloff=falloff, interp=interp,
+                              pair_chunk=pair_chunk, **opts)
+    if kernel == "fitted":
+        return fitted_kernel(meas.scan, meas.time, grid, falloff=falloff, interp=interp,
+                             pair_chunk=pair_chunk, **opts)
+    raise ValueError(f"kernel: expected 'sampled', 'fitted' or a nlosjax.kernels.Kernel, got "
+                     f"{kernel!r}")
+
+
+@jax.jit
+def wiener(G: GramOperator, b, lam):
+    """Jitted :meth:`GramOperator.wiener`."""
+    return G.wiener(b, lam)
+
+
+@functools.partial(jax.jit, static_argnames=("max_steps",))
+def gram_cg(G: GramOperator, b, rtol, max_steps, x0=None):
+    """CG on ``GᵀG ρ = Gᵀ b`` (problem P2); returns ``(ρ, info)``."""
+    return cg_normal(G.normal, G.adjoint(b), rtol=rtol, max_steps=max_steps, x0=x0)
+
+
+def full_cg(meas: Measurement, grid: VolumeGrid, *, interp="linear", rtol=1e-4, max_steps=50,
+            pair_chunk=None, x0=None):
+    """CG on ``AᵀA ρ = Aᵀ i`` (problem P1, falloff on); returns ``(ρ, info)``."""
+    scan, time = meas.scan, meas.time
+
+    @jax.jit
+    def run(data, x0):
+        def normal(x):
+            return backproject_data(scan, time, forward(scan, time, grid, x, falloff=True,
+                                                        interp=interp, pair_chunk=pair_chunk),
+                                    grid, falloff=True, interp=interp, pair_chunk=pair_chunk)
+
+        rhs = backproject_data(scan, time, data, grid, falloff=True, interp=interp,
+                               pair_chunk=pair_chunk)
+        return cg_normal(normal, rhs, rtol=rtol, max_steps=max_steps, x0=x0)
+
+    return run(meas.data, x0)
+
+
+def _check_positive(name, v):
+    v = float(v)
+    if not v > 0:
+        raise ValueError(f"{name}: expected a positive number, got {v}")
+    return v
+
+
+@register_method("gram-wiener")
+def _gram_wiener(meas, grid, *, falloff=False, interp="linear", kernel="sampled", snr=100.0,
+                 kernel_options=None, pair_chunk=None, timer=None):
+    """One backprojection and a Wiener deconvolution with the Gram kernel."""
+    snr = _check_positive("snr", snr)
+    bp = timer("backprojection", backproject, meas, grid, falloff=falloff, interp=interp,
+               pair_chunk=pair_chunk)
+    k = timer("kernel", gram_kernel, meas, grid, kernel, falloff=falloff, interp=interp,
+              kernel_options=kernel_options, pair_chunk=pair_chunk)
+    G = k.operator(grid)
+    rho = timer("deconvolution", wiener, G, bp.astype(G.kernel_hat.real.dtype), 1.0 / snr)
+    return rho, {"options": dict(falloff=falloff, interp=interp, kernel=k.method, snr=snr),
+                 "kernel_info": {kk: v for kk, v in k.info.items() if not isinstance(v, list)}}
+
+
+@register_method("gram-cg")
+def _gram_cg(meas, grid, *, falloff=False, interp="linear", kernel="sampled", rtol=1e-4,
+             max_steps=50, warm_start=None, snr=100.0, kernel_options=None, pair_chunk=None,
+             timer=None):
+    """One backprojection and CG on the normal equations of P2 (``warm_start="wiener"``)."""
+    rtol = _check_positive("rtol", rtol)
+    bp = timer("backprojection", backproject, meas, grid, falloff=falloff, interp=interp,
+               pair_chunk=pair_chunk)
+    k = timer("kernel", gram_kernel, meas, grid, kernel, falloff=falloff, interp=interp,
+              kernel_options=kernel_options, pair_chunk=pair_chunk)
+    G = k.operator(grid)
+    b = bp.astype(G.kernel_hat.real.dtype)
+    x0 = None
+    if warm_start == "wiener":
+        x0 = timer("warm_start", wiener, G, b, 1.0 / _check_positive("snr", snr))
+    elif warm_start is not None:
+        raise ValueError(f"warm_start: expected None or 'wiener', got {warm_start!r}")
+    rho, info = timer("deconvolution", gram_cg, G, b, rtol, int(max_steps), x0)
+    return rho, {"options": dict(falloff=falloff, interp=interp, kernel=k.method, rtol=rtol,
+                                 max_steps=int(max_steps), warm_start=warm_start),
+                 **_info(info),
+                 "kernel_info": {kk: v for kk, v in k.info.items() if not isinstance(v, list)}}
+
+
+@register_method("full-cg")
+def _full_cg(meas, grid, *, interp="linear", rtol=1e-4, max_steps=50, pair_chunk=None,
+             timer=None):
+    """CG on ``AᵀA ρ = Aᵀ i``: a forward model and a backprojection every iteration."""
+    rtol = _check_positive("rtol", rtol)
+    rho, info = timer("solve", full_cg, meas, grid, interp=interp, rtol=rtol,
+                      max_steps=int(max_steps), pair_chunk=pair_chunk)
+    return rho, {"options": dict(falloff=True, interp=interp, rtol=rtol,
+                                 max_steps=int(max_steps)), **_info(info)}

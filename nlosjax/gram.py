@@ -1,0 +1,239 @@
+"""The Gram operator AᵀA as a 3-D convolution (paper §4, Proposition 1).
+
+``AᵀA ρ ≈ f ∗ (d(z)·ρ)`` with a spatially invariant kernel ``f`` and a depth weight
+``d(z) = z⁻⁴`` (falloff Gram), ``z⁻⁶`` (confocal falloff Gram, §4.3) or ``1`` (the alternative
+Gram ``(A>0)ᵀA``, the paper's choice in its experiments).
+
+* :func:`psf` computes one exact Gram column ``AᵀA δ_x`` through the operators, on a kernel
+  grid of ``(2n_x − 1, 2n_y − 1, n_z)`` voxels centred on ``x``.
+* :class:`GramOperator` is the zero-padded (linear, not wrap-around) convolution via ``rfftn``
+  with the kernel's transform cached, with its exact adjoint and an exact Fourier-domain
+  Tikhonov/Wiener solve on the padded (circulant) grid.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Complex, Float
+
+from . import _validate as V
+from .geometry import Scan, TimeAxis, VolumeGrid
+from .operators import backproject_data, forward
+
+__all__ = ["depth_power", "depth_weight", "kernel_shape_for", "psf", "GramOperator",
+           "fast_len"]
+
+
+def depth_power(scan: Scan, falloff: bool) -> int:
+    """Power ``q`` of the Gram's depth normalisation ``k = f / z^q`` (4, 6 confocal, 0 alt)."""
+    if not falloff:
+        return 0
+    return 6 if scan.kind == "confocal" else 4
+
+
+def depth_weight(grid: VolumeGrid, power: int, dtype=None) -> Float[Array, " n_z"]:
+    """``z⁻ᵖ`` at the voxel-centre depths of ``grid`` (m⁻ᵖ); ones for ``power = 0``."""
+    zs = grid.axes(dtype)[2]
+    return jnp.ones_like(zs) if power == 0 else zs ** (-power)
+
+
+def kernel_shape_for(grid: VolumeGrid) -> tuple[int, int, int]:
+    """The paper's kernel grid: lateral extent ``2n − 1`` voxels, the volume's depth samples
+    (``n_z``, or ``n_z + 1`` when even, so the kernel has a centre voxel)."""
+    nx, ny, nz = grid.shape
+    return (2 * nx - 1, 2 * ny - 1, nz + 1 - nz % 2)
+
+
+def fast_len(n: int) -> int:
+    """Smallest 2·3·5-smooth integer ≥ n (an FFT-friendly padded length)."""
+    m = max(1, int(n))
+    while True:
+        k = m
+        for p in (2, 3, 5):
+            while k % p == 0:
+                k //= p
+        if k == 1:
+            return m
+        m += 1
+
+
+def _snap(grid: VolumeGrid, point) -> np.ndarray:
+    """Centre of the lattice voxel (of ``grid``'s lattice, possibly outside it) nearest ``point``."""
+    lo, h = np.asarray(grid.lo, np.float64), np.asarray(grid.voxel_size, np.float64)
+    idx = np.round((np.asarray(point, np.float64) - lo) / h - 0.5)
+    return lo + (idx + 0.5) * h
+
+
+def psf(scan: Scan, time: TimeAxis, grid: VolumeGrid, point, *, falloff: bool = False,
+        interp: str = "linear", normalize: bool = True, kernel_shape=None, pair_chunk=None,
+        dtype=None) -> Float[Array, "kx ky kz"]:
+    """Exact Gram column ``AᵀA δ_x`` (``falloff=True``) or ``(A>0)ᵀA δ_x`` (``falloff=False``).
+
+    Parameters
+    ----------
+    scan, time, grid
+        The capture geometry and the reconstruction grid (its voxel size sets the kernel's).
+    point : (3,) array
+        Where the unit-albedo voxel sits (m); snapped to the grid's voxel lattice.
+    falloff : bool
+        Falloff in the backprojection (the forward model always has it).
+    normalize : bool
+        Multiply by ``z^q`` (``q`` from :func:`depth_power`) so that PSFs at different depths
+        become comparable (Proposition 1).
+    kernel_shape : tuple, optional
+        Shape of the kernel grid, odd sizes, centred on the point; default
+        :func:`kernel_shape_for`. Kernel voxels not in front of the wall are zero.
+
+    Returns
+    -------
+    (kx, ky, kz) array; the point sits at index ``(kx // 2, ky // 2, kz // 2)``.
+    """
+    ks = tuple(kernel_shape or kernel_shape_for(grid))
+    if len(ks) != 3 or any(int(k) % 2 == 0 or int(k) < 1 for k in ks):
+        raise ValueError(f"kernel_shape: expected three odd positive sizes, got {ks}")
+    point = V.as_float_array(point, "point")
+    if point.shape != (3,):
+        raise ValueError(f"point: expected a 3-vector (m), got shape {tuple(point.shape)}")
+    xc = _snap(grid, point)
+    h = np.asarray(grid.voxel_size, np.float64)
+    wall = max(float(np.max(np.asarray(p)[:, 2])) for p in
+               (scan.sensor_points, scan.laser_points) if p is not None)
+    if xc[2] <= wall:
+        raise ValueError(f"point: z = {xc[2]:.4g} m is not in front of the wall (z > {wall:.4g})")
+    dtype = dtype or grid.lo.dtype
+    one = VolumeGrid(xc - h / 2, xc + h / 2, (1, 1, 1))
+    data = forward(scan, time, one, jnp.ones((1, 1, 1), dtype), falloff=True, interp=interp,
+                   pair_chunk=pair_chunk)
+    c = np.array(ks) // 2
+    z_of = xc[2] + (np.arange(ks[2]) - c[2]) * h[2]
+    first = int(np.argmax(z_of - h[2] / 2 > wall)) if np.any(z_of - h[2] / 2 > wall) else ks[2]
+    out = jnp.zeros(ks, dtype)
+    if first < ks[2]:
+        lo = xc - (c + 0.5) * h
+        lo[2] = z_of[first] - h[2] / 2
+        hi = xc + (np.array(ks) - c - 0.5) * h
+        sub = VolumeGrid(lo, hi, (ks[0], ks[1], ks[2] - first))
+        vals = backproject_data(scan, time, data, sub, falloff=falloff, interp=interp,
+                                pair_chunk=pair_chunk)
+        out = out.at[:, :, first:].set(vals.astype(dtype))
+    if normalize:
+        out = out * xc[2] ** depth_power(scan, falloff)
+    return out
+
+
+class GramOperator(eqx.Module):
+    """``G ρ = f ∗ (d(z)·ρ)``: linear 3-D convolution on the volume, via cached ``rfftn``.
+
+    The volume is zero-padded to ``fft_shape`` (≥ volume + kernel − 1 per axis, FFT-friendly)
+    so that the circular convolution equals the linear one; the output is cropped back to the
+    volume (kernel centre at ``kernel_shape // 2``). :meth:`adjoint` is its exact transpose.
+
+    Attributes
+    ----------
+    kernel_hat : complex array
+        ``rfftn`` of the zero-padded kernel, shape ``fft_shape[:2] + (fft_shape[2]//2 + 1,)``.
+    weight : (n_z,) array
+        Depth weight ``d(z)`` applied before the convolution.
+    """
+
+    kernel_hat: Complex[Array, "fx fy fzh"]
+    weight: Float[Array, " n_z"]
+    vol_shape: tuple[int, int, int] = eqx.field(static=True)
+    kernel_shape: tuple[int, int, int] = eqx.field(static=True)
+    fft_shape: tuple[int, int, int] = eqx.field(static=True)
+
+    def __init__(self, kernel, vol_shape, weight=None, fft_shape=None):
+        kernel = V.as_float_array(kernel, "kernel")
+        if kernel.ndim != 3:
+            raise ValueError(f"kernel: expected a 3-D array, got shape {tuple(kernel.shape)}")
+        V.check_finite(kernel, "kernel")
+        self.vol_shape = V.check_shape_tuple(vol_shape, "vol_shape", ndim=3)
+        self.kernel_shape = tuple(int(k) for k in kernel.shape)
+        need = tuple(n + k - 1 for n, k in zip(self.vol_shape, self.kernel_shape, strict=True))
+        if fft_shape is None:
+            fft_shape = tuple(fast_len(m) for m in need)
+        fft_shape = V.check_shape_tuple(fft_shape, "fft_shape", ndim=3)
+        if any(f < m for f, m in zip(fft_shape, need, strict=True)):
+            raise ValueError(f"fft_shape: {fft_shape} is smaller than volume + kernel − 1 = {need}"
+                             " (the convolution would wrap around)")
+        self.fft_shape = fft_shape
+        self.kernel_hat = jnp.fft.rfftn(kernel, s=fft_shape)
+        if weight is None:
+            weight = jnp.ones(self.vol_shape[2], kernel.dtype)
+        weight = V.as_float_array(weight, "weight")
+        if weight.shape != (self.vol_shape[2],):
+            raise ValueError(f"weight: expected shape (n_z,) = ({self.vol_shape[2]},), got "
+                             f"{tuple(weight.shape)}")
+        self.weight = weight.astype(kernel.dtype)
+
+    @classmethod
+    def from_kernel(cls, kernel, grid: VolumeGrid, power: int = 0, fft_shape=None):
+        """Gram operator on ``grid`` with the depth weight ``z^-power``."""
+        kernel = V.as_float_array(kernel, "kernel")
+        return cls(kernel, grid.shape, depth_weight(grid, power, kernel.dtype), fft_shape)
+
+    # -- padding helpers ------------------------------------------------------------------------
+    @property
+    def _offset(self):
+        return tuple(k // 2 for k in self.kernel_shape)
+
+    def _crop(self, full):
+        o, n = self._offset, self.vol_shape
+        return full[o[0]:o[0] + n[0], o[1]:o[1] + n[1], o[2]:o[2] + n[2]]
+
+    def _embed(self, vol):
+        """Adjoint of :meth:`_crop`: ``vol`` placed at the crop offset of a zero padded array."""
+        o, n, f = self._offset, self.vol_shape, self.fft_shape
+        return jnp.pad(vol, [(o[i], f[i] - o[i] - n[i]) for i in range(3)])
+
+    def _conv(self, vol_padded_at_origin, conj=False):
+        k = jnp.conj(self.kernel_hat) if conj else self.kernel_hat
+        return jnp.fft.irfftn(jnp.fft.rfftn(vol_padded_at_origin) * k, s=self.fft_shape)
+
+    def _pad_origin(self, vol):
+        n, f = self.vol_shape, self.fft_shape
+        return jnp.pad(vol, [(0, f[i] - n[i]) for i in range(3)])
+
+    def _check(self, x, name):
+        if x.shape != self.vol_shape:
+            raise ValueError(f"{name}: expected shape {self.vol_shape}, got {tuple(x.shape)}")
+
+    # -- the operator ----------------------------------------------------------------------------
+    def __call__(self, rho):
+        """``f ∗ (d·ρ)`` cropped to the volume."""
+        self._check(rho, "rho")
+        return self._crop(self._conv(self._pad_origin(rho * self.weight)))
+
+    def adjoint(self, y):
+        """Exact transpose: ``d · (f ⋆ y)`` (correlation), restricted to the volume."""
+        self._check(y, "y")
+        n = self.vol_shape
+        full = self._conv(self._embed(y), conj=True)
+        return full[:n[0], :n[1], :n[2]] * self.weight
+
+    def normal(self, rho):
+        """``GᵀG ρ``."""
+        return self.adjoint(self(rho))
+
+    def wiener(self, b, lam):
+        """Fourier-domain Tikhonov/Wiener solve of ``G ρ = b`` on the padded (circulant) grid.
+
+        ``u = argmin ‖C u − b̃‖² + λ‖u‖²`` exactly for the circulant extension ``C`` of the
+        convolution (``b̃`` = ``b`` embedded at the crop offset), ``ρ = u / d``; ``λ`` is
+        relative to ``max |f̂|²``. Where ``d`` underflows ``ρ`` is set to 0, never Inf/NaN.
+        """
+        self._check(b, "b")
+        k2 = jnp.abs(self.kernel_hat) ** 2
+        lam_abs = lam * jnp.max(k2)
+        u_hat = jnp.conj(self.kernel_hat) * jnp.fft.rfftn(self._embed(b)) / (k2 + lam_abs)
+        n = self.vol_shape
+        u = jnp.fft.irfftn(u_hat, s=self.fft_shape)[:n[0], :n[1], :n[2]]
+        safe = self.weight > jnp.finfo(self.weight.dtype).tiny
+        return jnp.where(safe, u / jnp.where(safe, self.weight, 1.0), 0.0)
+
+    def lipschitz(self):
+        """An upper bound on ``‖G‖²`` (max |f̂|² · max d²), for proximal-gradient steps."""
+        return jnp.max(jnp.abs(self.kernel_hat) ** 2) * jnp.max(self.weight) ** 2
+

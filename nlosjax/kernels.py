@@ -1,0 +1,336 @@
+"""Convolution kernels for the Gram operator: sampled (SVD), fitted (autodiff), and analysis.
+
+The paper calibrates its kernel once per setup: PSFs at 3×3×3 points, aligned, and the first
+singular vector of their stack (the seed code's method, :func:`sampled_kernel`). The kernel
+that is best *in the operator sense* — minimising ``Σ_j ‖AᵀA p_j − f ∗ (d·p_j)‖²`` over random
+sparse probe volumes — is fitted with optimistix (:func:`fitted_kernel`). Both are cached on
+disk keyed by the geometry.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _atomic
+from .geometry import Scan, TimeAxis, VolumeGrid
+from .gram import GramOperator, depth_power, depth_weight, kernel_shape_for, psf
+from .operators import backproject_data, forward
+
+__all__ = ["Kernel", "sampled_kernel", "fitted_kernel", "spatial_invariance", "cache_dir"]
+
+_CACHE_VERSION = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class Kernel:
+    """A Gram convolution kernel ``f`` with the depth power of its weight ``z^-power``.
+
+    Attributes
+    ----------
+    values : (kx, ky, kz) array
+        Kernel on the voxel lattice of the grid it was made for, centre at ``shape // 2``.
+    power : int
+        Depth weight power (4, 6 or 0); see :func:`nlosjax.gram.depth_power`.
+    method : str
+        ``"sampled"``, ``"fitted"`` (or a user label).
+    info : dict
+        Method figures: ``energy_fraction`` (sampled: share of the PSF stack's energy in the
+        rank-1 approximation), ``relative_residual`` (fitted), ``cached`` and more.
+    gain : (n_z,) array or None
+        Per-depth gain fitted with the kernel (multiplies the depth weight).
+    """
+
+    values: Any
+    power: int
+    method: str
+    info: dict
+    gain: Any = None
+
+    def operator(self, grid: VolumeGrid, fft_shape=None) -> GramOperator:
+        """The :class:`GramOperator` ``f ∗ (g(z)·z^-power·ρ)`` on ``grid``."""
+        w = depth_weight(grid, self.power, jnp.asarray(self.values).dtype)
+        if self.gain is not None:
+            w = w * jnp.asarray(self.gain, w.dtype)
+        return GramOperator(self.values, grid.shape, w, fft_shape)
+
+
+# ---------------------------------------------------------------------------------------------
+# cache
+# ---------------------------------------------------------------------------------------------
+def cache_dir() -> Path:
+    """Kernel cache folder: ``$NLOSJAX_CACHE`` or ``~/.cache/nlosjax``, subfolder ``kernels``."""
+    root = os.environ.get("NLOSJAX_CACHE") or os.path.join(os.path.expanduser("~"), ".cache",
+                                                           "nlosjax")
+    return Path(root) / "kernels"
+
+
+def _geometry_key(scan: Scan, time: TimeAxis, grid: VolumeGrid, **options) -> str:
+    h = hashlib.sha256()
+    h.update(f"v{_CACHE_VERSION}|{scan.kind}|{time.n_bins}|{grid.shape}".encode())
+    for arr in (scan.laser_points, scan.sensor_points, scan.laser_normals, scan.sensor_normals,
+                time.t0, time.bin_width, grid.lo, grid.hi):
+        if arr is not None:
+            h.update(np.ascontiguousarray(np.asarray(arr, np.float64)).tobytes())
+    h.update(json.dumps(options, sort_keys=True, default=str).encode())
+    return h.hexdigest()[:32]
+
+
+def _resolve_cache(cache) -> Path | None:
+    if cache is False or cache is None and os.environ.get("NLOSJAX_NO_CACHE"):
+        return None
+    return cache_dir() if cache in (None, True) else Path(cache)
+
+
+def _load_cached(folder: Path | None, key: str):
+    if folder is None:
+        return None
+    path = folder / f"{key}.npz"
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            info = json.loads(str(z["info"]))
+            gain = z["gain"] if "gain" in z.files else None
+            return Kernel(jnp.asarray(z["values"]), int(z["power"]), str(z["method"]),
+                          {**info, "cached": True}, None if gain is None else jnp.asarray(gain))
+    except (OSError, ValueError, KeyError):
+        return None  # a corrupt cache entry is recomputed, not trusted
+
+
+def _store(folder: Path | None, key: str, k: Kernel):
+    if folder is None:
+        return
+    arrays = dict(values=np.asarray(k.values), power=k.power, method=k.method,
+                  info=json.dumps(k.info, default=float))
+    if k.gain is not None:
+        arrays["gain"] = np.asarray(k.gain)
+    _atomic.save_npz_atomic(folder / f"{key}.npz", **arrays)
+
+
+# ---------------------------------------------------------------------------------------------
+# sampled (SVD) kernel
+# ---------------------------------------------------------------------------------------------
+def _sample_points(grid: VolumeGrid, n: int, fractions=None):
+    lo, hi = np.asarray(grid.lo, np.float64), np.asarray(grid.hi, np.float64)
+    f = np.asarray(fractions if fractions is not None else (np.arange(n) + 0.5) / n)
+    axes = [lo[a] + f * (hi[a] - lo[a]) for a in range(3)]
+    X, Y, Z = np.meshgrid(*axes, indexing="ij")
+    return np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=-1)
+
+
+def rank1(stack):
+    """Best rank-1 fit of the rows of ``stack`` (n, K): ``(kernel, coefficients, energy)``.
+
+    Uses the eigen-decomposition of the small (n, n) Gram of the rows; the kernel is scaled so
+    the mean coefficient is 1 and its sum is positive.
+    """
+    M = jnp.reshape(stack, (stack.shape[0], -1))
+    C = M @ M.T
+    evals, evecs = jnp.linalg.eigh(C)
+    u = evecs[:, -1]
+    s1 = jnp.sqrt(jnp.maximum(evals[-1], 0.0))
+    v = (u @ M) / jnp.where(s1 > 0, s1, 1.0)
+    coef = u * s1
+    scale = jnp.mean(coef)
+    kernel = v * scale
+    energy = evals[-1] / jnp.maximum(jnp.sum(jnp.maximum(evals, 0.0)), jnp.finfo(M.dtype).tiny)
+    sign = jnp.where(jnp.sum(kernel) < 0, -1.0, 1.0)
+    return (kernel * sign).reshape(stack.shape[1:]), coef / jnp.where(scale == 0, 1, scale), energy
+
+
+def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: bool = False,
+                   interp: str = "linear", n_samples: int = 3, fractions=None,
+                   kernel_shape=None, cache=None, pair_chunk=None) -> Kernel:
+    """Kernel from PSFs at ``n_samples³`` points of the grid, aligned, rank-1 (SVD).
+
+    Parameters
+    ----------
+    falloff : bool
+        ``False``: the alternative Gram ``(A>0)ᵀA`` (weight 1); ``True``: ``AᵀA`` (weight
+        ``z⁻⁴``, or ``z⁻⁶`` for confocal scans).
+    n_samples, fractions
+        Sample points at the given fractions of the box along each axis (default the centres
+        of ``n_samples`` equal cells).
+    cache : None, False or path
+        On-disk cache (default :func:`cache_dir`); ``False`` disables it.
+
+    Returns
+    -------
+    Kernel
+        ``info["energy_fraction"]`` is the share of the PSF stack's energy that the single
+        kernel captures (1 means exactly spatially invariant); ``1 −`` it is the error of the
+        convolutional approximation at the sample points.
+    """
+    ks = tuple(kernel_shape or kernel_shape_for(grid))
+    opts = dict(kind="sampled", falloff=bool(falloff), interp=interp, n=int(n_samples),
+                fractions=None if fractions is None else list(map(float, fractions)), ks=ks)
+    folder = _resolve_cache(cache)
+    key = _geometry_key(scan, time, grid, **opts)
+    hit = _load_cached(folder, key)
+    if hit is not None:
+        return hit
+    pts = _sample_points(grid, n_samples, fractions)
+    stack = jnp.stack([psf(scan, time, grid, p, falloff=falloff, interp=interp,
+                           kernel_shape=ks, pair_chunk=pair_chunk) for p in pts])
+    kernel, coef, energy = rank1(stack)
+    info = {"energy_fraction": float(energy), "n_psfs": int(len(pts)),
+            "coefficients": [float(c) for c in np.asarray(coef)],
+            "sample_points": np.asarray(pts).tolist(), "cached": False}
+    k = Kernel(kernel, depth_power(scan, falloff), "sampled", info)
+    _store(folder, key, k)
+    return k
+
+
+# ---------------------------------------------------------------------------------------------
+# fitted kernel (operator sense)
+# ---------------------------------------------------------------------------------------------
+def _probes(grid: VolumeGrid, n_probes: int, density: float, key, dtype):
+    keys = jax.random.split(key, 2 * n_probes)
+    out = []
+    for j in range(n_probes):
+        mask = jax.random.uniform(keys[2 * j], grid.shape) < density
+        vals = jax.random.uniform(keys[2 * j + 1], grid.shape, dtype, 0.5, 1.5)
+        out.append(jnp.where(mask, vals, 0.0))
+    return jnp.stack(out)
+
+
+def fitted_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: bool = False,
+                  interp: str = "linear", n_probes: int = 4, density: float = 0.01,
+                  per_depth_gain: bool = False, init: Kernel | None = None,
+                  kernel_shape=None, max_steps: int = 50, rtol: float = 1e-6,
+                  key=None, cache=None, pair_chunk=None) -> Kernel:
+    """The single convolution closest to the Gram in the operator sense, fitted by autodiff.
+
+    Minimises ``Σ_j ‖AᵀA p_j − f ∗ (g·d·p_j)‖²`` over the kernel ``f`` (and, with
+    ``per_depth_gain``, a per-depth gain ``g``) for ``n_probes`` random sparse probe volumes
+    ``p_j`` with optimistix's Gauss–Newton (lineax normal-CG inner solves; the Jacobian is
+    never formed). The exact ``AᵀA p_j`` cost one forward and one backprojection each.
+
+    Returns
+    -------
+    Kernel
+        ``info["relative_residual"]``: ``√(Σ‖AᵀAp − Gp‖² / Σ‖AᵀAp‖²)`` at the fit (the
+        operator-sense approximation error on the probes), ``info["init_residual"]`` the same
+        for the initial kernel, ``info["steps"]``.
+    """
+    import lineax as lx
+    import optimistix as optx
+
+    ks = tuple(kernel_shape or kernel_shape_for(grid))
+    seed = 0 if key is None else int(np.asarray(jax.random.key_data(key)).ravel()[-1])
+    opts = dict(kind="fitted", falloff=bool(falloff), interp=interp, n=int(n_probes),
+                density=float(density), gain=bool(per_depth_gain), ks=ks, seed=seed,
+                steps=int(max_steps), rtol=float(rtol),
+                init=None if init is None else hashlib.sha256(
+                    np.asarray(init.values).tobytes()).hexdigest()[:16])
+    folder = _resolve_cache(cache)
+    ckey = _geometry_key(scan, time, grid, **opts)
+    hit = _load_cached(folder, ckey)
+    if hit is not None:
+        return hit
+    dtype = grid.lo.dtype
+    key = jax.random.PRNGKey(seed) if key is None else key
+    probes = _probes(grid, n_probes, density, key, dtype)
+    targets = jnp.stack([
+        backproject_data(scan, time, forward(scan, time, grid, p, falloff=True, interp=interp,
+                                             pair_chunk=pair_chunk),
+                         grid, falloff=falloff, interp=interp, pair_chunk=pair_chunk)
+        for p in probes])
+    power = depth_power(scan, falloff)
+    d = depth_weight(grid, power, dtype)
+    scale = jnp.sqrt(jnp.sum(targets**2))
+    if init is None:
+        f0 = psf(scan, time, grid, np.asarray(grid.lo + grid.hi) / 2, falloff=falloff,
+                 interp=interp, kernel_shape=ks, pair_chunk=pair_chunk)
+    else:
+        f0 = jnp.asarray(init.values, dtype)
+    base = GramOperator(f0, grid.shape, d)
+
+    def apply(params, p):
+        f, g = params
+        op = GramOperator(f, grid.shape, d * g)
+        return op(p)
+
+    def residual(params, _):
+        return jax.vmap(lambda p, t: apply(params, p) - t)(probes, targets) / scale
+
+    g0 = jnp.ones(grid.shape[2], dtype)
+    # best scalar multiple of the initial kernel first: a cheap, well-conditioned start
+    pred0 = jax.vmap(base)(probes)
+    alpha = jnp.vdot(pred0, targets) / jnp.maximum(jnp.vdot(pred0, pred0), jnp.finfo(dtype).tiny)
+    params0 = (f0 * alpha, g0)
+    init_res = float(jnp.sqrt(jnp.sum(residual(params0, None) ** 2)))
+    if per_depth_gain:
+        fn = residual
+        y0 = params0
+    else:
+        def fn(f, _):
+            return residual((f, g0), None)
+        y0 = params0[0]
+    solver = optx.GaussNewton(rtol=rtol, atol=rtol * 1e-3,
+                              linear_solver=lx.NormalCG(rtol=1e-4, atol=1e-8, max_steps=100))
+    sol = optx.least_squares(fn, solver, y0, max_steps=max_steps, throw=False)
+    f, g = (sol.value if per_depth_gain else (sol.value, g0))
+    res = float(jnp.sqrt(jnp.sum(residual((f, g), None) ** 2)))
+    info = {"relative_residual": res, "init_residual": init_res,
+            "steps": int(sol.stats["num_steps"]),
+            "converged": bool(sol.result == optx.RESULTS.successful),
+            "n_probes": int(n_probes), "density": float(density), "cached": False}
+    k = Kernel(f, power, "fitted", info, g if per_depth_gain else None)
+    _store(folder, ckey, k)
+    return k
+
+
+# ---------------------------------------------------------------------------------------------
+# spatial invariance (paper Fig. 2)
+# ---------------------------------------------------------------------------------------------
+def spatial_invariance(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: bool = False,
+                       interp: str = "linear", n_lateral: int = 5, depths=None,
+                       kernel_shape=None, pair_chunk=None) -> dict:
+    """Normalised PSFs over an ``n_lateral × n_lateral`` lateral set at several depths.
+
+    Returns
+    -------
+    dict
+        ``depths`` (m), ``correlation`` (n_depths, n_lateral, n_lateral): normalised correlation
+        of each PSF with the centre one of its depth; ``rank1_energy`` (n_depths,): energy share
+        a single kernel captures among the PSFs of each depth; ``rank1_energy_all``: over all
+        PSFs at all depths; ``peak`` (n_depths, n_lateral, n_lateral): normalised peak values.
+    """
+    lo, hi = np.asarray(grid.lo, np.float64), np.asarray(grid.hi, np.float64)
+    if depths is None:
+        depths = lo[2] + (np.arange(3) + 0.5) / 3 * (hi[2] - lo[2])
+    depths = np.atleast_1d(np.asarray(depths, np.float64))
+    fr = (np.arange(n_lateral) + 0.5) / n_lateral
+    xs, ys = lo[0] + fr * (hi[0] - lo[0]), lo[1] + fr * (hi[1] - lo[1])
+    ks = tuple(kernel_shape or kernel_shape_for(grid))
+    corr = np.zeros((len(depths), n_lateral, n_lateral))
+    peak = np.zeros_like(corr)
+    energy = np.zeros(len(depths))
+    all_psfs = []
+    c = n_lateral // 2
+    for di, z in enumerate(depths):
+        ps = [[psf(scan, time, grid, (x, y, z), falloff=falloff, interp=interp, kernel_shape=ks,
+                   pair_chunk=pair_chunk) for y in ys] for x in xs]
+        ref = ps[c][c].ravel()
+        for i in range(n_lateral):
+            for j in range(n_lateral):
+                v = ps[i][j].ravel()
+                corr[di, i, j] = float(jnp.vdot(v, ref) / (jnp.linalg.norm(v) *
+                                                           jnp.linalg.norm(ref)))
+                peak[di, i, j] = float(jnp.max(v))
+        stack = jnp.stack([p for row in ps for p in row])
+        energy[di] = float(rank1(stack)[2])
+        all_psfs.append(stack)
+    e_all = float(rank1(jnp.concatenate(all_psfs))[2])
+    return {"depths": depths, "x": xs, "y": ys, "correlation": corr, "rank1_energy": energy,
+            "rank1_energy_all": e_all, "peak": peak}

@@ -27,9 +27,17 @@ __all__ = ["depth_power", "depth_weight", "kernel_shape_for", "psf", "GramOperat
 
 
 def depth_power(scan: Scan, falloff: bool) -> int:
-    """Power ``q`` of the Gram's depth normalisation ``k = f / z^q`` (4, 6 confocal, 0 alt)."""
+    """Power ``q`` of the Gram's depth normalisation ``k = f / z^q``.
+
+    ``AᵀA``: 4 (Proposition 1), 6 for confocal scans (§4.3). ``(A>0)ᵀA``: 2. The paper states
+    that the alternative Gram needs no normalisation, but its forward model keeps the falloff:
+    the PSF mass of the discretised ``(A>0)ᵀA`` falls as ``z^-2.1 … z^-2.5`` (measured on a
+    3 m wall, confocal and 5D; ``tests/test_gram.py::test_measured_depth_powers``), and leaving
+    it out raises the convolution's relative error from 8 % to 19 % on the test geometry of
+    ``test_gram_convolution_against_explicit_gram``. Pass ``power=`` to override.
+    """
     if not falloff:
-        return 0
+        return 2
     return 6 if scan.kind == "confocal" else 4
 
 
@@ -67,8 +75,8 @@ def _snap(grid: VolumeGrid, point) -> np.ndarray:
 
 
 def psf(scan: Scan, time: TimeAxis, grid: VolumeGrid, point, *, falloff: bool = False,
-        interp: str = "linear", normalize: bool = True, kernel_shape=None, pair_chunk=None,
-        dtype=None) -> Float[Array, "kx ky kz"]:
+        interp: str = "linear", normalize: bool = True, power: int | None = None,
+        kernel_shape=None, pair_chunk=None, dtype=None) -> Float[Array, "kx ky kz"]:
     """Exact Gram column ``AᵀA δ_x`` (``falloff=True``) or ``(A>0)ᵀA δ_x`` (``falloff=False``).
 
     Parameters
@@ -80,8 +88,9 @@ def psf(scan: Scan, time: TimeAxis, grid: VolumeGrid, point, *, falloff: bool = 
     falloff : bool
         Falloff in the backprojection (the forward model always has it).
     normalize : bool
-        Multiply by ``z^q`` (``q`` from :func:`depth_power`) so that PSFs at different depths
-        become comparable (Proposition 1).
+        Multiply by ``z^q`` so that PSFs at different depths become comparable (Proposition 1).
+    power : int, optional
+        ``q``; default :func:`depth_power`.
     kernel_shape : tuple, optional
         Shape of the kernel grid, odd sizes, centred on the point; default
         :func:`kernel_shape_for`. Kernel voxels not in front of the wall are zero.
@@ -119,7 +128,7 @@ def psf(scan: Scan, time: TimeAxis, grid: VolumeGrid, point, *, falloff: bool = 
                                 pair_chunk=pair_chunk)
         out = out.at[:, :, first:].set(vals.astype(dtype))
     if normalize:
-        out = out * xc[2] ** depth_power(scan, falloff)
+        out = out * xc[2] ** (depth_power(scan, falloff) if power is None else power)
     return out
 
 
@@ -204,14 +213,14 @@ class GramOperator(eqx.Module):
     def __call__(self, rho):
         """``f ∗ (d·ρ)`` cropped to the volume."""
         self._check(rho, "rho")
-        return self._crop(self._conv(self._pad_origin(rho * self.weight)))
+        return self._crop(self._conv(self._pad_origin(rho * self.weight[None, None, :])))
 
     def adjoint(self, y):
         """Exact transpose: ``d · (f ⋆ y)`` (correlation), restricted to the volume."""
         self._check(y, "y")
         n = self.vol_shape
         full = self._conv(self._embed(y), conj=True)
-        return full[:n[0], :n[1], :n[2]] * self.weight
+        return full[:n[0], :n[1], :n[2]] * self.weight[None, None, :]
 
     def normal(self, rho):
         """``GᵀG ρ``."""
@@ -230,8 +239,9 @@ class GramOperator(eqx.Module):
         u_hat = jnp.conj(self.kernel_hat) * jnp.fft.rfftn(self._embed(b)) / (k2 + lam_abs)
         n = self.vol_shape
         u = jnp.fft.irfftn(u_hat, s=self.fft_shape)[:n[0], :n[1], :n[2]]
-        safe = self.weight > jnp.finfo(self.weight.dtype).tiny
-        return jnp.where(safe, u / jnp.where(safe, self.weight, 1.0), 0.0)
+        w = self.weight[None, None, :]
+        safe = w > jnp.finfo(w.dtype).tiny
+        return jnp.where(safe, u / jnp.where(safe, w, 1.0), 0.0)
 
     def lipschitz(self):
         """An upper bound on ``‖G‖²`` (max |f̂|² · max d²), for proximal-gradient steps."""

@@ -149,14 +149,16 @@ def rank1(stack):
 
 def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: bool = False,
                    interp: str = "linear", n_samples: int = 3, fractions=None,
-                   kernel_shape=None, cache=None, pair_chunk=None) -> Kernel:
+                   kernel_shape=None, power: int | None = None, cache=None,
+                   pair_chunk=None) -> Kernel:
     """Kernel from PSFs at ``n_samples³`` points of the grid, aligned, rank-1 (SVD).
 
     Parameters
     ----------
     falloff : bool
-        ``False``: the alternative Gram ``(A>0)ᵀA`` (weight 1); ``True``: ``AᵀA`` (weight
-        ``z⁻⁴``, or ``z⁻⁶`` for confocal scans).
+        ``False``: the alternative Gram ``(A>0)ᵀA``; ``True``: ``AᵀA``.
+    power : int, optional
+        Depth weight ``z^-power``; default :func:`nlosjax.gram.depth_power` (2, 4 or 6).
     n_samples, fractions
         Sample points at the given fractions of the box along each axis (default the centres
         of ``n_samples`` equal cells).
@@ -171,21 +173,23 @@ def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: boo
         convolutional approximation at the sample points.
     """
     ks = tuple(kernel_shape or kernel_shape_for(grid))
+    q = depth_power(scan, falloff) if power is None else int(power)
     opts = dict(kind="sampled", falloff=bool(falloff), interp=interp, n=int(n_samples),
-                fractions=None if fractions is None else list(map(float, fractions)), ks=ks)
+                fractions=None if fractions is None else list(map(float, fractions)), ks=ks,
+                power=q)
     folder = _resolve_cache(cache)
     key = _geometry_key(scan, time, grid, **opts)
     hit = _load_cached(folder, key)
     if hit is not None:
         return hit
     pts = _sample_points(grid, n_samples, fractions)
-    stack = jnp.stack([psf(scan, time, grid, p, falloff=falloff, interp=interp,
+    stack = jnp.stack([psf(scan, time, grid, p, falloff=falloff, interp=interp, power=q,
                            kernel_shape=ks, pair_chunk=pair_chunk) for p in pts])
     kernel, coef, energy = rank1(stack)
     info = {"energy_fraction": float(energy), "n_psfs": int(len(pts)),
             "coefficients": [float(c) for c in np.asarray(coef)],
             "sample_points": np.asarray(pts).tolist(), "cached": False}
-    k = Kernel(kernel, depth_power(scan, falloff), "sampled", info)
+    k = Kernel(kernel, q, "sampled", info)
     _store(folder, key, k)
     return k
 
@@ -204,16 +208,22 @@ def _probes(grid: VolumeGrid, n_probes: int, density: float, key, dtype):
 
 
 def fitted_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: bool = False,
-                  interp: str = "linear", n_probes: int = 4, density: float = 0.01,
+                  interp: str = "linear", n_probes: int = 16, density: float = 0.1,
                   per_depth_gain: bool = False, init: Kernel | None = None,
-                  kernel_shape=None, max_steps: int = 50, rtol: float = 1e-6,
-                  key=None, cache=None, pair_chunk=None) -> Kernel:
+                  kernel_shape=None, power: int | None = None, max_steps: int = 20,
+                  rtol: float = 1e-6, key=None, cache=None, pair_chunk=None) -> Kernel:
     """The single convolution closest to the Gram in the operator sense, fitted by autodiff.
 
     Minimises ``Σ_j ‖AᵀA p_j − f ∗ (g·d·p_j)‖²`` over the kernel ``f`` (and, with
     ``per_depth_gain``, a per-depth gain ``g``) for ``n_probes`` random sparse probe volumes
-    ``p_j`` with optimistix's Gauss–Newton (lineax normal-CG inner solves; the Jacobian is
-    never formed). The exact ``AᵀA p_j`` cost one forward and one backprojection each.
+    ``p_j``. The kernel enters linearly: CG (lineax) on the normal equations, the transpose of
+    the FFT convolution taken by autodiff (the Jacobian is never formed); the per-depth gain,
+    if asked, by optimistix Gauss–Newton, alternating with the kernel. The exact ``AᵀA p_j``
+    cost one forward and one backprojection each.
+
+    The kernel has ~4× as many taps as the volume has voxels: with too few probes the fit
+    over-fits them (3 probes of 5 % density generalised worse than the sampled kernel in the
+    tests; 16 of 10 % generalise better), and ``max_steps`` CG steps also regularise.
 
     Returns
     -------
@@ -222,14 +232,16 @@ def fitted_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: bool
         operator-sense approximation error on the probes), ``info["init_residual"]`` the same
         for the initial kernel, ``info["steps"]``.
     """
-    import lineax as lx
     import optimistix as optx
 
+    from .linsolve import lstsq_cg
+
     ks = tuple(kernel_shape or kernel_shape_for(grid))
+    power = depth_power(scan, falloff) if power is None else int(power)
     seed = 0 if key is None else int(np.asarray(jax.random.key_data(key)).ravel()[-1])
     opts = dict(kind="fitted", falloff=bool(falloff), interp=interp, n=int(n_probes),
                 density=float(density), gain=bool(per_depth_gain), ks=ks, seed=seed,
-                steps=int(max_steps), rtol=float(rtol),
+                steps=int(max_steps), rtol=float(rtol), power=power,
                 init=None if init is None else hashlib.sha256(
                     np.asarray(init.values).tobytes()).hexdigest()[:16])
     folder = _resolve_cache(cache)
@@ -245,12 +257,11 @@ def fitted_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: bool
                                              pair_chunk=pair_chunk),
                          grid, falloff=falloff, interp=interp, pair_chunk=pair_chunk)
         for p in probes])
-    power = depth_power(scan, falloff)
     d = depth_weight(grid, power, dtype)
     scale = jnp.sqrt(jnp.sum(targets**2))
     if init is None:
         f0 = psf(scan, time, grid, np.asarray(grid.lo + grid.hi) / 2, falloff=falloff,
-                 interp=interp, kernel_shape=ks, pair_chunk=pair_chunk)
+                 interp=interp, power=power, kernel_shape=ks, pair_chunk=pair_chunk)
     else:
         f0 = jnp.asarray(init.values, dtype)
     base = GramOperator(f0, grid.shape, d)
@@ -267,23 +278,29 @@ def fitted_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: bool
     # best scalar multiple of the initial kernel first: a cheap, well-conditioned start
     pred0 = jax.vmap(base)(probes)
     alpha = jnp.vdot(pred0, targets) / jnp.maximum(jnp.vdot(pred0, pred0), jnp.finfo(dtype).tiny)
-    params0 = (f0 * alpha, g0)
-    init_res = float(jnp.sqrt(jnp.sum(residual(params0, None) ** 2)))
-    if per_depth_gain:
-        fn = residual
-        y0 = params0
-    else:
-        def fn(f, _):
-            return residual((f, g0), None)
-        y0 = params0[0]
-    solver = optx.GaussNewton(rtol=rtol, atol=rtol * 1e-3,
-                              linear_solver=lx.NormalCG(rtol=1e-4, atol=1e-8, max_steps=100))
-    sol = optx.least_squares(fn, solver, y0, max_steps=max_steps, throw=False)
-    f, g = (sol.value if per_depth_gain else (sol.value, g0))
+    f, g = f0 * alpha, g0
+    init_res = float(jnp.sqrt(jnp.sum(residual((f, g), None) ** 2)))
+    steps = 0
+    converged = True
+    for _ in range(3 if per_depth_gain else 1):
+        # the kernel enters linearly: CG on the normal equations, transposes by autodiff;
+        # warm start by solving for the correction to the current kernel
+        delta, info = lstsq_cg(
+            lambda f_, g=g: jax.vmap(lambda p: apply((f_, g), p))(probes) / scale,
+            -residual((f, g), None), f, rtol=rtol, max_steps=max_steps)
+        f = f + delta
+        steps += int(info["iterations"])
+        converged = converged and bool(info["converged"])
+        if per_depth_gain:
+            # the n_z gains by Gauss–Newton (a small dense problem) with the kernel fixed
+            gs = optx.least_squares(lambda g_, _: residual((f, g_), None),
+                                    optx.GaussNewton(rtol=1e-6, atol=1e-9), g,
+                                    max_steps=20, throw=False)
+            g = gs.value
+            steps += int(gs.stats["num_steps"])
     res = float(jnp.sqrt(jnp.sum(residual((f, g), None) ** 2)))
     info = {"relative_residual": res, "init_residual": init_res,
-            "steps": int(sol.stats["num_steps"]),
-            "converged": bool(sol.result == optx.RESULTS.successful),
+            "steps": steps, "converged": converged,
             "n_probes": int(n_probes), "density": float(density), "cached": False}
     k = Kernel(f, power, "fitted", info, g if per_depth_gain else None)
     _store(folder, ckey, k)

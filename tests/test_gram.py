@@ -1,0 +1,284 @@
+"""Gram PSFs, kernels, the rfftn Gram operator and the P1/P2 solvers (float64)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.signal import convolve
+
+import nlosjax as nj
+from nlosjax import gram, kernels
+from nlosjax.deconv import cg_normal, full_cg, gram_cg
+from nlosjax.testing import check_adjoint
+
+RNG = np.random.default_rng(7)
+SCAN = nj.Scan.confocal(nj.Scan.grid((0.0, 0.0), 1.0, (16, 16)), grid_shape=(16, 16))
+TIME = nj.TimeAxis(0.0, 0.01, 160)
+GRID = nj.VolumeGrid([-0.1, -0.1, 0.4], [0.1, 0.1, 0.6], (6, 6, 5))
+
+
+def test_gram_operator_is_linear_convolution_with_exact_adjoint():
+    K = RNG.random((9, 7, 5))
+    w = RNG.random(6) + 0.5
+    G = gram.GramOperator(K, (5, 4, 6), weight=w)
+    assert check_adjoint(G, G.adjoint, (5, 4, 6), (5, 4, 6), n_trials=3) <= 1e-12
+    x = RNG.random((5, 4, 6))
+    full = convolve(x * w, K, mode="full")
+    np.testing.assert_allclose(G(jnp.asarray(x)), full[4:9, 3:7, 2:8], rtol=1e-11, atol=1e-12)
+    assert all(f >= n + k - 1 for f, n, k in zip(G.fft_shape, (5, 4, 6), K.shape, strict=True))
+    with pytest.raises(ValueError, match="fft_shape"):
+        gram.GramOperator(K, (5, 4, 6), fft_shape=(8, 8, 8))
+    with pytest.raises(ValueError, match="rho"):
+        G(jnp.zeros((5, 4, 5)))
+
+
+def test_fast_len_is_smooth_and_minimal():
+    for n in (1, 7, 11, 97, 209, 313):
+        m = gram.fast_len(n)
+        assert m >= n
+        k = m
+        for p in (2, 3, 5):
+            while k % p == 0:
+                k //= p
+        assert k == 1
+    assert gram.fast_len(97) == 100 and gram.fast_len(313) == 320
+
+
+def _explicit_gram(scan, time, grid, falloff):
+    """Dense AᵀA (or (A>0)ᵀA) column by column through the operators."""
+    n = grid.n_voxels
+    cols = []
+    for v in range(n):
+        e = np.zeros(n)
+        e[v] = 1.0
+        y = nj.forward(scan, time, grid, e.reshape(grid.shape), falloff=True)
+        cols.append(np.asarray(nj.backproject_data(scan, time, y, grid, falloff=falloff)).ravel())
+    return np.stack(cols, axis=1)
+
+
+@pytest.mark.parametrize("falloff", [False, True])
+def test_psf_is_the_exact_gram_column_and_normalised(falloff):
+    grid = nj.VolumeGrid([-0.1, -0.1, 0.4], [0.1, 0.1, 0.6], (3, 3, 3))
+    M = _explicit_gram(SCAN, TIME, grid, falloff)
+    centers = np.asarray(grid.centers())
+    p = gram.psf(SCAN, TIME, grid, centers[1, 1, 1], falloff=falloff, normalize=False)
+    assert p.shape == (5, 5, 3)
+    # the kernel grid around the centre voxel contains the whole volume at offsets -1..1
+    col = M[:, 13].reshape(3, 3, 3)
+    np.testing.assert_allclose(p[1:4, 1:4, :], col, rtol=1e-10)
+    pn = gram.psf(SCAN, TIME, grid, centers[1, 1, 1], falloff=falloff)
+    q = gram.depth_power(SCAN, falloff)
+    assert q == (6 if falloff else 2)
+    np.testing.assert_allclose(pn, p * centers[1, 1, 1, 2] ** q, rtol=1e-12)
+
+
+def test_psf_kernel_voxels_behind_wall_are_zero():
+    grid = nj.VolumeGrid([-0.1, -0.1, 0.02], [0.1, 0.1, 0.22], (4, 4, 5))
+    p = np.asarray(gram.psf(SCAN, TIME, grid, (0.0, 0.0, 0.06), kernel_shape=(7, 7, 9)))
+    # kernel z centres: 0.06 + (k - 4) * 0.04 -> the first three are at z <= 0
+    assert np.all(p[:, :, :3] == 0) and np.all(np.isfinite(p)) and p[:, :, 4].max() > 0
+    with pytest.raises(ValueError, match="kernel_shape"):
+        gram.psf(SCAN, TIME, grid, (0, 0, 0.1), kernel_shape=(6, 7, 9))
+    with pytest.raises(ValueError, match="point"):
+        gram.psf(SCAN, TIME, grid, (0, 0, -0.1))
+
+
+@pytest.mark.parametrize("falloff", [False, True])
+def test_gram_convolution_against_explicit_gram_reports_error(falloff):
+    """f ∗ (d·ρ) with the sampled kernel against explicit AᵀA on a small grid."""
+    k = kernels.sampled_kernel(SCAN, TIME, GRID, falloff=falloff, cache=False)
+    assert 0.8 < k.info["energy_fraction"] <= 1.0 + 1e-12
+    G = k.operator(GRID)
+    M = _explicit_gram(SCAN, TIME, GRID, falloff)
+    x = RNG.random(GRID.shape)
+    exact = (M @ x.ravel()).reshape(GRID.shape)
+    approx = np.asarray(G(jnp.asarray(x)))
+    err = np.linalg.norm(approx - exact) / np.linalg.norm(exact)
+    # a wide wall (1 m) against a 0.2 m volume: the convolution is a good approximation
+    # (measured: 8 % without falloff, 4.5 % with it)
+    assert err < (0.06 if falloff else 0.10)
+    # and the kernel is no accident: a kernel shifted by one voxel is clearly worse
+    shifted = gram.GramOperator(np.roll(np.asarray(k.values), 1, axis=0), GRID.shape, G.weight)
+    err_shift = np.linalg.norm(np.asarray(shifted(jnp.asarray(x))) - exact) / np.linalg.norm(exact)
+    assert err_shift > 1.5 * err
+
+
+def test_small_wall_breaks_assumption_and_is_reported():
+    small = nj.Scan.confocal(nj.Scan.grid((0.0, 0.0), 0.1, (6, 6)))
+    wide = nj.Scan.confocal(nj.Scan.grid((0.0, 0.0), 2.0, (16, 16)))
+    grid = nj.VolumeGrid([-0.3, -0.3, 0.3], [0.3, 0.3, 0.6], (6, 6, 4))
+    e_small = kernels.sampled_kernel(small, TIME, grid, cache=False).info["energy_fraction"]
+    e_wide = kernels.sampled_kernel(wide, TIME, grid, cache=False).info["energy_fraction"]
+    assert e_small < e_wide  # the error of the approximation is reported, not hidden
+    assert e_small < 0.9
+
+
+def test_rank1_recovers_an_exact_rank_one_stack():
+    v = RNG.random((4, 3, 2))
+    a = np.array([1.0, 2.0, 0.5])
+    stack = jnp.asarray(a[:, None, None, None] * v[None])
+    kern, coef, energy = kernels.rank1(stack)
+    np.testing.assert_allclose(energy, 1.0, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(coef)[:, None, None, None] * np.asarray(kern), stack,
+                               rtol=1e-10)
+    np.testing.assert_allclose(np.mean(coef), 1.0)
+
+
+def test_kernel_cache_roundtrip(tmp_path):
+    k1 = kernels.sampled_kernel(SCAN, TIME, GRID, cache=tmp_path)
+    assert not k1.info["cached"] and len(list(tmp_path.glob("*.npz"))) == 1
+    k2 = kernels.sampled_kernel(SCAN, TIME, GRID, cache=tmp_path)
+    assert k2.info["cached"]
+    np.testing.assert_array_equal(k1.values, k2.values)
+    # another geometry gets another entry
+    kernels.sampled_kernel(SCAN, nj.TimeAxis(0.0, 0.01, 150), GRID, cache=tmp_path)
+    assert len(list(tmp_path.glob("*.npz"))) == 2
+    # a corrupt entry is recomputed, not trusted
+    for p in tmp_path.glob("*.npz"):
+        p.write_bytes(b"garbage")
+    k3 = kernels.sampled_kernel(SCAN, TIME, GRID, cache=tmp_path)
+    assert not k3.info["cached"]
+    np.testing.assert_allclose(k3.values, k1.values)
+
+
+def test_wiener_is_the_exact_circulant_tikhonov_solution():
+    K = RNG.random((5, 5, 3))
+    G = gram.GramOperator(K, (4, 4, 3))
+    b = jnp.asarray(RNG.random((4, 4, 3)))
+    lam = 1e-2
+    u = G.wiener(b, lam)
+    # the same system solved densely on the padded grid
+    L = G.fft_shape
+    N = int(np.prod(L))
+    Kp = np.zeros(L)
+    Kp[:5, :5, :3] = K
+    C = np.zeros((N, N))
+    for j in range(N):
+        e = np.zeros(N)
+        e[j] = 1
+        C[:, j] = np.real(np.fft.ifftn(np.fft.fftn(Kp) * np.fft.fftn(e.reshape(L)))).ravel()
+    bt = np.asarray(G._embed(b)).ravel()
+    lam_abs = lam * np.max(np.abs(np.fft.rfftn(Kp)) ** 2)
+    ud = np.linalg.solve(C.T @ C + lam_abs * np.eye(N), C.T @ bt).reshape(L)[:4, :4, :3]
+    np.testing.assert_allclose(u, ud, rtol=1e-8, atol=1e-10)
+
+
+def test_cg_normal_against_dense_solve_and_honest_flag():
+    A = RNG.random((30, 12))
+    N = A.T @ A
+    b = RNG.random(12)
+    x, info = cg_normal(lambda v: jnp.asarray(N) @ v, jnp.asarray(b), rtol=1e-10, max_steps=200)
+    np.testing.assert_allclose(x, np.linalg.solve(N, b), rtol=1e-7)
+    assert bool(info["converged"]) and float(info["relative_residual"]) <= 1e-10
+    # too few steps on an ill-conditioned system: the flag says so
+    H = np.array([[1.0 / (i + j + 1) for j in range(12)] for i in range(12)])
+    _, bad = cg_normal(lambda v: jnp.asarray(H) @ v, jnp.asarray(b), rtol=1e-12, max_steps=3)
+    assert not bool(bad["converged"]) and int(bad["iterations"]) == 3
+    # an all-zero right-hand side gives zero, not NaN
+    z, zinfo = cg_normal(lambda v: jnp.asarray(N) @ v, jnp.zeros(12), rtol=1e-6, max_steps=5)
+    assert np.all(np.asarray(z) == 0) and bool(zinfo["converged"])
+
+
+def test_gram_cg_solves_p2_for_its_own_operator():
+    k = kernels.sampled_kernel(SCAN, TIME, GRID, cache=False)
+    G = k.operator(GRID)
+    rho = RNG.random(GRID.shape)
+    b = G(jnp.asarray(rho))
+    x, info = gram_cg(G, b, 1e-9, 500)
+    assert bool(info["converged"])
+    np.testing.assert_allclose(G(x), b, rtol=1e-6, atol=1e-8 * float(jnp.abs(b).max()))
+
+
+def test_full_cg_matches_dense_least_squares():
+    grid = nj.VolumeGrid([-0.1, -0.1, 0.4], [0.1, 0.1, 0.6], (3, 3, 2))
+    rho = RNG.random(grid.shape)
+    data = np.asarray(nj.forward(SCAN, TIME, grid, rho)) + 1e-3 * RNG.random((256, 160))
+    m = nj.Measurement(SCAN, TIME, data)
+    x, info = full_cg(m, grid, rtol=1e-10, max_steps=200)
+    cols = []
+    for v in range(grid.n_voxels):
+        e = np.zeros(grid.n_voxels)
+        e[v] = 1
+        cols.append(np.asarray(nj.forward(SCAN, TIME, grid, e.reshape(grid.shape))).ravel())
+    A = np.stack(cols, axis=1)
+    ls = np.linalg.lstsq(A, data.ravel(), rcond=None)[0]
+    np.testing.assert_allclose(np.asarray(x).ravel(), ls, rtol=1e-6)
+    assert bool(info["converged"])
+
+
+def test_fitted_kernel_beats_sampled_in_the_operator_sense():
+    sampled = kernels.sampled_kernel(SCAN, TIME, GRID, cache=False)
+    fitted = kernels.fitted_kernel(SCAN, TIME, GRID, init=sampled, cache=False,
+                                   key=jax.random.PRNGKey(3))
+    assert fitted.info["relative_residual"] < fitted.info["init_residual"]
+    # on fresh probes it generalises: its operator error is below the sampled kernel's
+    M = _explicit_gram(SCAN, TIME, GRID, False)
+    rng = np.random.default_rng(11)
+
+    def err(k, density):
+        out = []
+        for _ in range(3):
+            p = (rng.random(GRID.shape) < density) * rng.random(GRID.shape)
+            exact = (M @ p.ravel()).reshape(GRID.shape)
+            approx = np.asarray(k.operator(GRID)(jnp.asarray(p)))
+            out.append(np.linalg.norm(approx - exact) / np.linalg.norm(exact))
+        return np.mean(out)
+
+    for density in (0.1, 0.5):
+        assert err(fitted, density) < err(sampled, density)
+
+
+def test_fitted_kernel_with_per_depth_gain_fits_better():
+    plain = kernels.fitted_kernel(SCAN, TIME, GRID, n_probes=6, max_steps=10, cache=False)
+    gained = kernels.fitted_kernel(SCAN, TIME, GRID, n_probes=6, max_steps=10, cache=False,
+                                   per_depth_gain=True)
+    assert gained.gain is not None and gained.gain.shape == (GRID.shape[2],)
+    assert gained.info["relative_residual"] <= plain.info["relative_residual"] + 1e-9
+
+
+def test_spatial_invariance_numbers():
+    out = kernels.spatial_invariance(SCAN, TIME, GRID, n_lateral=3, depths=[0.45, 0.55])
+    assert out["correlation"].shape == (2, 3, 3)
+    np.testing.assert_allclose(out["correlation"][:, 1, 1], 1.0)
+    assert np.all(out["correlation"] > 0.5) and np.all(out["correlation"] <= 1 + 1e-12)
+    assert 0.5 < out["rank1_energy_all"] <= 1 + 1e-12
+
+
+@pytest.mark.parametrize("method", ["gram-wiener", "gram-cg"])
+def test_reconstruct_gram_methods_report_times_and_find_a_point(method):
+    rho = np.zeros(GRID.shape)
+    rho[2, 3, 2] = 1.0
+    m = nj.Measurement(SCAN, TIME, nj.forward(SCAN, TIME, GRID, rho))
+    r = nj.reconstruct(m, GRID, method=method, kernel_options={"cache": False})
+    assert {"time_backprojection_s", "time_deconvolution_s", "time_kernel_s"} <= set(r.info)
+    idx = np.unravel_index(int(np.argmax(np.asarray(r.albedo))), GRID.shape)
+    assert idx == (2, 3, 2)
+    if method == "gram-cg":
+        assert r.info["iterations"] >= 1 and "relative_residual" in r.info
+
+
+def test_reconstruct_full_cg_reports_iterations():
+    rho = np.zeros(GRID.shape)
+    rho[2, 3, 2] = 1.0
+    m = nj.Measurement(SCAN, TIME, nj.forward(SCAN, TIME, GRID, rho))
+    r = nj.reconstruct(m, GRID, method="full-cg", max_steps=30, rtol=1e-8)
+    assert r.info["iterations"] <= 30 and r.info["time_solve_s"] > 0
+    assert np.unravel_index(int(np.argmax(np.asarray(r.albedo))), GRID.shape) == (2, 3, 2)
+
+
+def test_measured_depth_powers():
+    """The PSF mass falls with depth as the depth weights say (wide wall, centred points)."""
+    t = nj.TimeAxis(0.0, 0.01, 300)
+    grid = nj.VolumeGrid([-0.1, -0.1, 0.2], [0.1, 0.1, 1.0], (5, 5, 16))
+    wall = nj.Scan.grid((0, 0), 3.0, (32, 32))
+    zs = np.array([0.35, 0.55, 0.75])
+    for scan in (nj.Scan.confocal(wall), nj.Scan.exhaustive(wall[::4], wall[1::4])):
+        for falloff in (False, True):
+            mass = [float(jnp.sum(gram.psf(scan, t, grid, (0, 0, z), falloff=falloff,
+                                           normalize=False, kernel_shape=(5, 5, 7))))
+                    for z in zs]
+            slope = -np.polyfit(np.log(zs), np.log(mass), 1)[0]
+            q = gram.depth_power(scan, falloff)
+            assert abs(slope - q) < 0.75, (scan.kind, falloff, slope, q)

@@ -2,15 +2,16 @@
 
 * ``gram-wiener``: one backprojection, then a Fourier-domain Wiener deconvolution with the Gram
   kernel (``λ = 1/snr`` relative to ``max |f̂|²``);
-* ``gram-cg``: one backprojection, then CG (lineax) on the normal equations of P2,
-  ``GᵀG ρ = Gᵀ ρ_bp`` — every iteration one FFT pair each way, no backprojection;
-* ``full-cg``: CG on the normal equations of P1, ``AᵀA ρ = Aᵀ i``, one forward model and one
+* ``gram-cg``: one backprojection, then the least-squares solve of P2, ``argmin ‖ρ_bp − Gρ‖``
+  — every iteration one FFT pair each way, no backprojection;
+* ``full-cg``: the least-squares solve of P1, ``argmin ‖i − Aρ‖``, one forward model and one
   backprojection per iteration (the slow exact baseline).
 
-Both CG variants stop on the same rule (:func:`cg_normal`): the relative residual of their
-normal equations ``‖r‖₂ ≤ rtol · ‖rhs‖₂`` and a relative CG step below ``rtol``, or
-``max_steps``; ``info`` reports iterations, the final relative residual and whether the
-residual rule was met.
+Both use the same Krylov solver and stopping rule: LSMR (lineax; the default, stable in
+float32 — CG on the normal equations squares the condition number of these strongly low-pass
+operators and broke down in float32 on the paper's bunny) or, with ``solver="cg"``, CG on the
+normal equations (:func:`nlosjax.linsolve.cg_normal`). ``info`` reports iterations, residuals
+and whether the tolerance was met.
 """
 
 from __future__ import annotations
@@ -18,11 +19,12 @@ from __future__ import annotations
 import functools
 
 import jax
+import jax.numpy as jnp
 
 from .geometry import VolumeGrid
 from .gram import GramOperator
 from .kernels import Kernel, fitted_kernel, sampled_kernel
-from .linsolve import cg_normal
+from .linsolve import cg_normal, lsmr
 from .measurement import Measurement
 from .operators import backproject, backproject_data, forward
 from .reconstruction import register_method
@@ -31,8 +33,8 @@ __all__ = ["cg_normal", "gram_kernel", "wiener", "gram_cg", "full_cg"]
 
 
 def _info(d):
-    return {k: (bool(v) if k == "converged" else int(v) if k == "iterations" else float(v))
-            for k, v in d.items()}
+    return {k: (bool(v) if k in ("converged", "breakdown") else int(v) if k == "iterations"
+                else float(v)) for k, v in d.items()}
 
 
 def gram_kernel(meas: Measurement, grid: VolumeGrid, kernel, *, falloff, interp,
@@ -57,29 +59,54 @@ def wiener(G: GramOperator, b, lam):
     return G.wiener(b, lam)
 
 
-@functools.partial(jax.jit, static_argnames=("max_steps",))
-def gram_cg(G: GramOperator, b, rtol, max_steps, x0=None):
-    """CG on ``GᵀG ρ = Gᵀ b`` (problem P2); returns ``(ρ, info)``."""
-    return cg_normal(G.normal, G.adjoint(b), rtol=rtol, max_steps=max_steps, x0=x0)
+SOLVERS = ("lsmr", "cg")
+
+
+@functools.partial(jax.jit, static_argnames=("max_steps", "solver"))
+def gram_cg(G: GramOperator, b, rtol, max_steps, x0=None, solver="lsmr"):
+    """Least squares ``argmin ‖b − G ρ‖`` (problem P2); returns ``(ρ, info)``.
+
+    ``solver="lsmr"`` (default): LSMR on ``G`` (stable in float32). ``solver="cg"``: CG on
+    ``GᵀG ρ = Gᵀb`` preconditioned with the circulant inverse (:meth:`GramOperator.precondition`).
+    """
+    if solver == "lsmr":
+        return lsmr(G, b, b, rtol=rtol, max_steps=max_steps, x0=x0)
+    return cg_normal(G.normal, G.adjoint(b), rtol=rtol, max_steps=max_steps, x0=x0,
+                     preconditioner=G.precondition)
 
 
 def full_cg(meas: Measurement, grid: VolumeGrid, *, interp="linear", rtol=1e-4, max_steps=50,
-            pair_chunk=None, x0=None):
-    """CG on ``AᵀA ρ = Aᵀ i`` (problem P1, falloff on); returns ``(ρ, info)``."""
+            pair_chunk=None, x0=None, solver="lsmr"):
+    """Least squares ``argmin ‖i − A ρ‖`` (problem P1, falloff on); returns ``(ρ, info)``.
+
+    A forward model and a backprojection every iteration; ``solver`` as :func:`gram_cg`
+    (``"cg"``: plain CG on ``AᵀA ρ = Aᵀi``).
+    """
     scan, time = meas.scan, meas.time
+    opts = dict(falloff=True, interp=interp, pair_chunk=pair_chunk)
+    x_like = jnp.zeros(grid.shape, meas.data.dtype)
 
     @jax.jit
     def run(data, x0):
-        def normal(x):
-            return backproject_data(scan, time, forward(scan, time, grid, x, falloff=True,
-                                                        interp=interp, pair_chunk=pair_chunk),
-                                    grid, falloff=True, interp=interp, pair_chunk=pair_chunk)
+        def A(x):
+            return forward(scan, time, grid, x, **opts)
 
-        rhs = backproject_data(scan, time, data, grid, falloff=True, interp=interp,
-                               pair_chunk=pair_chunk)
+        if solver == "lsmr":
+            return lsmr(A, data, x_like, rtol=rtol, max_steps=max_steps, x0=x0)
+
+        def normal(x):
+            return backproject_data(scan, time, A(x), grid, **opts)
+
+        rhs = backproject_data(scan, time, data, grid, **opts)
         return cg_normal(normal, rhs, rtol=rtol, max_steps=max_steps, x0=x0)
 
     return run(meas.data, x0)
+
+
+def _check_solver(solver):
+    if solver not in SOLVERS:
+        raise ValueError(f"solver: expected one of {SOLVERS}, got {solver!r}")
+    return solver
 
 
 def _check_positive(name, v):
@@ -106,8 +133,8 @@ def _gram_wiener(meas, grid, *, falloff=False, interp="linear", kernel="sampled"
 
 @register_method("gram-cg")
 def _gram_cg(meas, grid, *, falloff=False, interp="linear", kernel="sampled", rtol=1e-4,
-             max_steps=50, warm_start=None, snr=100.0, kernel_options=None, pair_chunk=None,
-             timer=None):
+             max_steps=50, solver="lsmr", warm_start=None, snr=100.0, kernel_options=None,
+             pair_chunk=None, timer=None):
     """One backprojection and CG on the normal equations of P2 (``warm_start="wiener"``)."""
     rtol = _check_positive("rtol", rtol)
     bp = timer("backprojection", backproject, meas, grid, falloff=falloff, interp=interp,
@@ -121,19 +148,22 @@ def _gram_cg(meas, grid, *, falloff=False, interp="linear", kernel="sampled", rt
         x0 = timer("warm_start", wiener, G, b, 1.0 / _check_positive("snr", snr))
     elif warm_start is not None:
         raise ValueError(f"warm_start: expected None or 'wiener', got {warm_start!r}")
-    rho, info = timer("deconvolution", gram_cg, G, b, rtol, int(max_steps), x0)
+    rho, info = timer("deconvolution", gram_cg, G, b, rtol, int(max_steps), x0,
+                      _check_solver(solver))
     return rho, {"options": dict(falloff=falloff, interp=interp, kernel=k.method, rtol=rtol,
-                                 max_steps=int(max_steps), warm_start=warm_start),
+                                 max_steps=int(max_steps), solver=solver,
+                                 warm_start=warm_start),
                  **_info(info),
                  "kernel_info": {kk: v for kk, v in k.info.items() if not isinstance(v, list)}}
 
 
 @register_method("full-cg")
-def _full_cg(meas, grid, *, interp="linear", rtol=1e-4, max_steps=50, pair_chunk=None,
-             timer=None):
-    """CG on ``AᵀA ρ = Aᵀ i``: a forward model and a backprojection every iteration."""
+def _full_cg(meas, grid, *, interp="linear", rtol=1e-4, max_steps=50, solver="lsmr",
+             pair_chunk=None, timer=None):
+    """Least squares on A itself: a forward model and a backprojection every iteration."""
     rtol = _check_positive("rtol", rtol)
     rho, info = timer("solve", full_cg, meas, grid, interp=interp, rtol=rtol,
-                      max_steps=int(max_steps), pair_chunk=pair_chunk)
-    return rho, {"options": dict(falloff=True, interp=interp, rtol=rtol,
+                      max_steps=int(max_steps), pair_chunk=pair_chunk,
+                      solver=_check_solver(solver))
+    return rho, {"options": dict(falloff=True, interp=interp, rtol=rtol, solver=solver,
                                  max_steps=int(max_steps)), **_info(info)}

@@ -243,6 +243,21 @@ class GramOperator(eqx.Module):
         safe = w > jnp.finfo(w.dtype).tiny
         return jnp.where(safe, u / jnp.where(safe, w, 1.0), 0.0)
 
+    def precondition(self, v, lam=1e-4):
+        """Circulant approximation of ``(GᵀG)⁻¹``: ``d⁻¹ · (|f̂|² + λ max|f̂|²)⁻¹ · d⁻¹`` (SPD).
+
+        Exact up to the boundary (crop) terms, so CG on ``GᵀG`` preconditioned with it converges
+        in a few iterations and stays stable in float32.
+        """
+        self._check(v, "v")
+        w = self.weight[None, None, :]
+        inv_w = jnp.where(w > jnp.finfo(w.dtype).tiny, 1.0 / jnp.where(w > 0, w, 1.0), 0.0)
+        k2 = jnp.abs(self.kernel_hat) ** 2
+        u = jnp.fft.irfftn(jnp.fft.rfftn(self._pad_origin(v * inv_w)) / (k2 + lam * jnp.max(k2)),
+                           s=self.fft_shape)
+        n = self.vol_shape
+        return u[:n[0], :n[1], :n[2]] * inv_w
+
     def lipschitz(self):
         """An upper bound on ``‖G‖²`` (max |f̂|² · max d²), for proximal-gradient steps."""
         return jnp.max(jnp.abs(self.kernel_hat) ** 2) * jnp.max(self.weight) ** 2

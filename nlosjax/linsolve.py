@@ -7,10 +7,10 @@ import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 
-__all__ = ["cg_normal", "lstsq_cg"]
+__all__ = ["cg_normal", "lstsq_cg", "lsmr"]
 
 
-def cg_normal(normal_op, rhs, *, rtol=1e-4, max_steps=50, x0=None):
+def cg_normal(normal_op, rhs, *, rtol=1e-4, max_steps=50, x0=None, preconditioner=None):
     """Solve ``N x = rhs`` for a symmetric PSD ``normal_op`` with lineax CG.
 
     The stopping rule is the relative residual ``‖rhs − N x‖₂ ≤ rtol·‖rhs‖₂`` together with a
@@ -19,26 +19,40 @@ def cg_normal(normal_op, rhs, *, rtol=1e-4, max_steps=50, x0=None):
     ``N/s`` with ``s`` the Rayleigh quotient of ``rhs``) and solved with ``atol = rtol``,
     ``rtol = 0``: the residual test then reads exactly as above.
 
+    ``preconditioner`` (optional) applies an SPD approximation of ``N⁻¹``; ill-conditioned
+    float32 systems (the Gram kernel is strongly low-pass) break CG down without one.
+
     Returns ``(x, info)`` with ``iterations``, ``relative_residual`` (recomputed from ``x``, not
-    CG's recursive estimate), ``converged`` (the rule met within ``max_steps``).
+    CG's recursive estimate), ``converged`` (the rule met within ``max_steps``) and
+    ``breakdown`` (CG lost positivity; ``x`` is then the start point, not NaN).
     """
+    # everything in normalised units: in float32, rhs·N·rhs overflows for raw photon counts
     tiny = jnp.finfo(rhs.dtype).tiny
     bnorm = jnp.linalg.norm(rhs)
     bsafe = jnp.where(bnorm > 0, bnorm, 1.0)
-    nb = normal_op(rhs)
-    bb = jnp.vdot(rhs, rhs)
-    scale = jnp.where(bb > tiny, jnp.vdot(rhs, nb) / jnp.where(bb > tiny, bb, 1.0), 1.0)
-    scale = jnp.where(scale > 0, scale, 1.0)
+    bhat = rhs / bsafe
+    scale = jnp.vdot(bhat, normal_op(bhat))
+    scale = jnp.where(jnp.isfinite(scale) & (scale > tiny), scale, 1.0)
     struct = jax.ShapeDtypeStruct(rhs.shape, rhs.dtype)
-    op = lx.FunctionLinearOperator(lambda v: normal_op(v) / scale, struct,
-                                   tags=lx.positive_semidefinite_tag)
+
+    def op_n(v):
+        return normal_op(v) / scale
+
+    op = lx.FunctionLinearOperator(op_n, struct, tags=lx.positive_semidefinite_tag)
     solver = lx.CG(rtol=0.0, atol=rtol, norm=optx.two_norm, max_steps=max_steps)
     options = {} if x0 is None else {"y0": x0 * scale / bsafe}
-    sol = lx.linear_solve(op, rhs / bsafe, solver, options=options, throw=False)
-    x = sol.value * bsafe / scale
-    rel = jnp.where(bnorm > 0, jnp.linalg.norm(rhs - normal_op(x)) / bsafe, 0.0)
+    if preconditioner is not None:
+        options["preconditioner"] = lx.FunctionLinearOperator(
+            lambda v: preconditioner(v) * scale, struct, tags=lx.positive_semidefinite_tag)
+    sol = lx.linear_solve(op, bhat, solver, options=options, throw=False)
+    # a CG breakdown (loss of positivity in finite precision) gives non-finite values: return
+    # the start point instead, flagged, never NaN/Inf
+    breakdown = ~jnp.all(jnp.isfinite(sol.value))
+    y = jnp.where(breakdown, jnp.zeros_like(bhat) if x0 is None else options["y0"], sol.value)
+    rel = jnp.where(bnorm > 0, jnp.linalg.norm(bhat - op_n(y)), 0.0)
+    x = y * (bsafe / scale)
     return x, {"iterations": sol.stats["num_steps"], "relative_residual": rel,
-               "converged": rel <= rtol}
+               "converged": (rel <= rtol) & ~breakdown, "breakdown": breakdown}
 
 
 def lstsq_cg(A, b, x_like, *, rtol=1e-6, max_steps=100):
@@ -53,3 +67,38 @@ def lstsq_cg(A, b, x_like, *, rtol=1e-6, max_steps=100):
         return At(A(x))[0]
 
     return cg_normal(normal, At(b)[0], rtol=rtol, max_steps=max_steps)
+
+
+def lsmr(A, b, x_like, *, rtol=1e-4, max_steps=50, x0=None):
+    """``argmin ‖A x − b‖₂`` with lineax LSMR (``A`` a linear function, ``Aᵀ`` by autodiff).
+
+    LSMR works with ``A`` rather than ``AᵀA``, so its conditioning is ``cond(A)``, not its
+    square: it stays stable in float32 where CG on the normal equations breaks down. Stopping
+    rule (lineax/scipy LSMR with ``atol = 0``): ``‖Aᵀr‖ ≤ rtol·‖A‖·‖r‖`` (least-squares
+    optimality) or ``‖r‖ ≤ rtol·(‖A‖‖x‖ + ‖b‖)`` or ``max_steps``. ``b`` is normalised first.
+
+    Returns ``(x, info)``: ``iterations``, ``relative_residual`` ``‖b − Ax‖/‖b‖``,
+    ``normal_residual`` ``‖Aᵀ(b − Ax)‖/‖Aᵀb‖``, ``converged`` (a tolerance met, not
+    ``max_steps`` nor the condition limit), ``breakdown`` (non-finite output, replaced by the
+    start point).
+    """
+    bnorm = jnp.linalg.norm(b)
+    bsafe = jnp.where(bnorm > 0, bnorm, 1.0)
+    struct = jax.ShapeDtypeStruct(x_like.shape, x_like.dtype)
+    op = lx.FunctionLinearOperator(A, struct)
+    options = {} if x0 is None else {"y0": x0 / bsafe}
+    solver = lx.LSMR(rtol=rtol, atol=0.0, max_steps=max_steps)
+    sol = lx.linear_solve(op, b / bsafe, solver, options=options, throw=False)
+    breakdown = ~jnp.all(jnp.isfinite(sol.value))
+    start = jnp.zeros_like(x_like) if x0 is None else options["y0"]
+    y = jnp.where(breakdown, start, sol.value)
+    r = b / bsafe - A(y)
+    At = jax.linear_transpose(A, x_like)
+    atb = jnp.linalg.norm(At(b / bsafe)[0])
+    normal = jnp.linalg.norm(At(r)[0]) / jnp.where(atb > 0, atb, 1.0)
+    converged = (sol.result == lx.RESULTS.successful) & (sol.stats["num_steps"] < max_steps)
+    return y * bsafe, {"iterations": sol.stats["num_steps"],
+                       "relative_residual": jnp.where(bnorm > 0, jnp.linalg.norm(r), 0.0),
+                       "normal_residual": jnp.where(bnorm > 0, normal, 0.0),
+                       "converged": converged & ~breakdown | (bnorm == 0),
+                       "breakdown": breakdown}

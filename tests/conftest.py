@@ -26,3 +26,10 @@ def data_file(rel: str) -> Path:
 @pytest.fixture
 def shared_data():
     return data_file
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _kernel_cache(tmp_path_factory):
+    """Keep kernel caches written by the tests out of the user's home."""
+    os.environ["NLOSJAX_CACHE"] = str(tmp_path_factory.mktemp("nlosjax-cache"))
+    yield

@@ -1,0 +1,223 @@
+"""Readers and writers for the public NLOS capture formats, into one canonical Measurement.
+
+``load(path)`` detects the format and returns a :class:`nlosjax.Measurement` in the frame of
+``CONVENTIONS.md`` (wall in z = 0, scene at z > 0, times in metres of path without the
+device-to-wall legs, data ``(n_pairs, n_bins)``), with provenance in its metadata
+(``format``, ``source_file``, ``conversions``). ``save(path, m)`` writes tal HDF5, which
+``load`` reads back exactly and tal opens.
+
+=================  =================================================  ======================
+format             file                                               reader
+=================  =================================================  ======================
+``conv_nlos``      .mat (v5/v7/v7.3) with an ``NLOSDATA`` struct      :func:`read_conv_nlos`
+``stanford_lct``   .mat with ``rect_data`` and ``width``              :func:`read_stanford_lct`
+``stanford_fk``    .mat with ``meas`` (+ ``tofgrid``)                 :func:`read_stanford_fk`
+``tal``            HDF5 with ``H`` (tal, and nlosjax's own files)     :func:`read_tal`
+``znlos``          HDF5 with ``data`` and ``deltaT``                  :func:`read_znlos`
+``exr``            OpenEXR stack (folder or multi-part file)          :func:`read_exr`
+=================  =================================================  ======================
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+from pathlib import Path
+
+from ._common import C, FormatError, UnknownFormatError
+from .conv_nlos import paper_grid, read_conv_nlos
+from .exr import read_exr, write_exr
+from .stanford import FK_REFERENCE, LCT_REFERENCE, read_stanford_fk, read_stanford_lct
+from .tal import read_tal, write_tal
+from .utils import (
+    bin_time,
+    crop_time,
+    downsample_grid,
+    remove_legs,
+    subtract_background,
+    zero_bins,
+)
+from .znlos import read_znlos
+
+__all__ = [
+    "C",
+    "FormatError",
+    "UnknownFormatError",
+    "FORMATS",
+    "LCT_REFERENCE",
+    "FK_REFERENCE",
+    "load",
+    "save",
+    "detect_format",
+    "describe",
+    "suggested_grid",
+    "paper_grid",
+    "read_conv_nlos",
+    "read_stanford_lct",
+    "read_stanford_fk",
+    "read_tal",
+    "write_tal",
+    "read_znlos",
+    "read_exr",
+    "write_exr",
+    "bin_time",
+    "crop_time",
+    "zero_bins",
+    "downsample_grid",
+    "subtract_background",
+    "remove_legs",
+]
+
+FORMATS = {
+    "conv_nlos": read_conv_nlos,
+    "stanford_lct": read_stanford_lct,
+    "stanford_fk": read_stanford_fk,
+    "tal": read_tal,
+    "znlos": read_znlos,
+    "exr": read_exr,
+}
+
+_HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
+
+
+def _mat_format(path: Path) -> str:
+    from ._mat import mat_variables
+
+    names = set(mat_variables(path))
+    if "NLOSDATA" in names:
+        return "conv_nlos"
+    if "rect_data" in names:
+        return "stanford_lct"
+    if "meas" in names:
+        return "stanford_fk"
+    if names == {"tofgrid"} or names == {"tofgrid", "pos"}:
+        raise UnknownFormatError(path, "tofgrid", "this is an f-k calibration file (tof.mat); "
+                                                  "load the meas file with tofgrid= this file")
+    raise UnknownFormatError(path, None, f"a .mat file with variables {sorted(names)}: none of "
+                                         "NLOSDATA (conv_nlos), rect_data (Stanford LCT), meas "
+                                         "(Stanford f-k)")
+
+
+def _hdf5_format(path: Path) -> str:
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            keys = set(f.keys())
+    except (OSError, ValueError) as exc:
+        raise FormatError(path, None, f"could not open as HDF5 ({exc})") from exc
+    if "H" in keys:
+        return "tal"
+    if "data" in keys and ("deltaT" in keys or "cameraGridPositions" in keys):
+        return "znlos"
+    raise UnknownFormatError(path, None, f"an HDF5 file with datasets {sorted(keys)}: neither "
+                                         "H (tal) nor data + deltaT (ZNLOS)")
+
+
+def detect_format(path) -> str:
+    """The format name of a capture file or EXR folder (a key of :data:`FORMATS`).
+
+    Detection reads the file's signature and variable names, never its extension alone.
+
+    Raises
+    ------
+    FileNotFoundError
+        When ``path`` does not exist.
+    UnknownFormatError
+        When the content matches no format.
+    """
+    from ._mat import mat_version
+    from .exr import is_exr
+
+    path = Path(path).expanduser()
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file or folder")
+    if path.is_dir():
+        if any(p.suffix.lower() == ".exr" for p in path.iterdir()):
+            return "exr"
+        raise UnknownFormatError(path, None, "a folder without .exr files")
+    if mat_version(path) is not None:
+        return _mat_format(path)
+    with open(path, "rb") as f:
+        head = f.read(8)
+    if head == _HDF5_MAGIC:
+        return _hdf5_format(path)
+    if is_exr(path):
+        return "exr"
+    if path.stat().st_size == 0:
+        raise UnknownFormatError(path, None, "the file is empty")
+    raise UnknownFormatError(path, None, "not a MATLAB .mat, HDF5 or OpenEXR file")
+
+
+def load(path, *, format: str | None = None, **overrides):
+    """Read a capture in any supported format into a :class:`nlosjax.Measurement`.
+
+    Parameters
+    ----------
+    path : path-like
+    format : str, optional
+        Skip detection (a key of :data:`FORMATS`).
+    **overrides
+        Keywords of the format's reader (e.g. ``bin_width_ps=``, ``channel=``, ``tofgrid=``,
+        ``bin_factor=``); an unknown keyword is an error that lists the accepted ones.
+
+    Returns
+    -------
+    Measurement
+    """
+    path = Path(path).expanduser()
+    fmt = detect_format(path) if format is None else format
+    if fmt not in FORMATS:
+        raise ValueError(f"format: expected one of {sorted(FORMATS)}, got {fmt!r}")
+    reader = FORMATS[fmt]
+    accepted = [p for p in inspect.signature(reader).parameters if p != "path"]
+    unknown = sorted(set(overrides) - set(accepted))
+    if unknown:
+        raise ValueError(f"{path}: the {fmt} reader does not take {unknown}; it takes "
+                         f"{accepted}")
+    return reader(path, **overrides)
+
+
+def save(path, measurement, **options) -> Path:
+    """Write ``measurement`` as a tal HDF5 file (nlosjax's own format); see :func:`write_tal`."""
+    return write_tal(path, measurement, **options)
+
+
+def suggested_grid(measurement):
+    """The reconstruction grid a file suggests (e.g. the conv_nlos paper grid), or ``None``."""
+    from ..geometry import VolumeGrid
+
+    raw = measurement.metadata.get("suggested_grid")
+    if raw is None:
+        return None
+    g = json.loads(raw)
+    return VolumeGrid(g["lo"], g["hi"], tuple(g["shape"]))
+
+
+def describe(path, **overrides) -> dict:
+    """What ``nlosjax info`` prints: format, scan pattern, shapes, time axis, wall extent."""
+    import numpy as np
+
+    fmt = detect_format(path)
+    m = load(path, **overrides)
+    s = m.scan
+    pts = np.asarray(s.all_points())
+    t0, w, n = float(m.time.t0), float(m.time.bin_width), m.time.n_bins
+    out = {
+        "file": str(path),
+        "format": fmt,
+        "scan": s.kind + (" (single laser)" if s.kind == "exhaustive" and s.n_lasers == 1
+                          else ""),
+        "n_pairs": s.n_pairs,
+        "n_lasers": s.n_lasers,
+        "n_sensors": s.n_sensors,
+        "grid_shape": s.grid_shape,
+        "data_shape": tuple(m.data.shape),
+        "time": {"t0_m": t0, "bin_width_m": w, "n_bins": n, "t_end_m": t0 + n * w,
+                 "bin_width_ps": w / C * 1e12},
+        "wall": {"x_m": [float(pts[:, 0].min()), float(pts[:, 0].max())],
+                 "y_m": [float(pts[:, 1].min()), float(pts[:, 1].max())],
+                 "z_m": [float(pts[:, 2].min()), float(pts[:, 2].max())]},
+        "metadata": m.metadata,
+    }
+    return out

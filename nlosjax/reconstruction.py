@@ -26,15 +26,19 @@ __all__ = ["Reconstruction", "reconstruct", "register_method", "METHODS"]
 
 METHODS: dict[str, Callable[..., tuple[Any, dict]]] = {}
 
-# modules that register further methods when imported (added as their issues land)
-METHOD_MODULES: tuple[str, ...] = ("nlosjax.deconv",)
+# modules that register further methods when imported; one not written yet is skipped
+METHOD_MODULES: tuple[str, ...] = ("nlosjax.deconv", "nlosjax.regularized", "nlosjax.baselines")
 
 
 def _load_methods():
     import importlib
 
     for name in METHOD_MODULES:
-        importlib.import_module(name)
+        try:
+            importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name != name:
+                raise
 
 
 def register_method(name: str):

@@ -125,7 +125,7 @@ def _gram_wiener(meas, grid, *, falloff=False, interp="linear", kernel="sampled"
                pair_chunk=pair_chunk)
     k = timer("kernel", gram_kernel, meas, grid, kernel, falloff=falloff, interp=interp,
               kernel_options=kernel_options, pair_chunk=pair_chunk)
-    G = k.operator(grid)
+    G = k.operator(grid, dtype=bp.dtype)
     rho = timer("deconvolution", wiener, G, bp.astype(G.kernel_hat.real.dtype), 1.0 / snr)
     return rho, {"options": dict(falloff=falloff, interp=interp, kernel=k.method, snr=snr),
                  "kernel_info": {kk: v for kk, v in k.info.items() if not isinstance(v, list)}}
@@ -141,7 +141,7 @@ def _gram_cg(meas, grid, *, falloff=False, interp="linear", kernel="sampled", rt
                pair_chunk=pair_chunk)
     k = timer("kernel", gram_kernel, meas, grid, kernel, falloff=falloff, interp=interp,
               kernel_options=kernel_options, pair_chunk=pair_chunk)
-    G = k.operator(grid)
+    G = k.operator(grid, dtype=bp.dtype)
     b = bp.astype(G.kernel_hat.real.dtype)
     x0 = None
     if warm_start == "wiener":

@@ -55,12 +55,15 @@ class Kernel:
     info: dict
     gain: Any = None
 
-    def operator(self, grid: VolumeGrid, fft_shape=None) -> GramOperator:
-        """The :class:`GramOperator` ``f ∗ (g(z)·z^-power·ρ)`` on ``grid``."""
-        w = depth_weight(grid, self.power, jnp.asarray(self.values).dtype)
+    def operator(self, grid: VolumeGrid, fft_shape=None, dtype=None) -> GramOperator:
+        """The :class:`GramOperator` ``f ∗ (g(z)·z^-power·ρ)`` on ``grid`` (in ``dtype``, by
+        default the kernel's)."""
+        values = jnp.asarray(self.values)
+        dtype = values.dtype if dtype is None else dtype
+        w = depth_weight(grid, self.power, dtype)
         if self.gain is not None:
-            w = w * jnp.asarray(self.gain, w.dtype)
-        return GramOperator(self.values, grid.shape, w, fft_shape)
+            w = w * jnp.asarray(self.gain, dtype)
+        return GramOperator(values.astype(dtype), grid.shape, w, fft_shape)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -82,12 +82,23 @@ def lsmr(A, b, x_like, *, rtol=1e-4, max_steps=50, x0=None):
     ``max_steps`` nor the condition limit), ``breakdown`` (non-finite output, replaced by the
     start point).
     """
+    if jax.config.jax_enable_x64 and b.dtype == jnp.float32:
+        # lineax's LSMR mixes Python-float constants (float64 under x64) into float32
+        # selects; run such problems in float64 and hand back float32
+        A64 = lambda x: A(x.astype(jnp.float32)).astype(jnp.float64)  # noqa: E731
+        x64 = None if x0 is None else x0.astype(jnp.float64)
+        x, info = lsmr(A64, b.astype(jnp.float64), x_like.astype(jnp.float64), rtol=rtol,
+                       max_steps=max_steps, x0=x64)
+        return x.astype(jnp.float32), info
     bnorm = jnp.linalg.norm(b)
     bsafe = jnp.where(bnorm > 0, bnorm, 1.0)
     struct = jax.ShapeDtypeStruct(x_like.shape, x_like.dtype)
     op = lx.FunctionLinearOperator(A, struct)
     options = {} if x0 is None else {"y0": x0 / bsafe}
-    solver = lx.LSMR(rtol=rtol, atol=0.0, max_steps=max_steps)
+    # tolerances in b's dtype: Python floats become float64 under x64 and lineax then mixes
+    # dtypes on float32 problems
+    solver = lx.LSMR(rtol=jnp.asarray(rtol, b.dtype), atol=jnp.asarray(0.0, b.dtype),
+                     max_steps=max_steps)
     sol = lx.linear_solve(op, b / bsafe, solver, options=options, throw=False)
     breakdown = ~jnp.all(jnp.isfinite(sol.value))
     start = jnp.zeros_like(x_like) if x0 is None else options["y0"]

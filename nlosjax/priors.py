@@ -85,7 +85,7 @@ class L1(Prior):
         return v + NonNeg().value(x) if self.nonneg else v
 
     def prox(self, v, t):
-        k = t * self.weight
+        k = jnp.asarray(t * self.weight, v.dtype)  # weights are float64 under x64: keep v's dtype
         if self.nonneg:
             return jnp.maximum(v - k, 0.0)
         return jnp.sign(v) * jnp.maximum(jnp.abs(v) - k, 0.0)
@@ -105,7 +105,7 @@ class Box(Prior):
         return jnp.where(jnp.all((x >= self.lo - tol) & (x <= self.hi + tol)), 0.0, jnp.inf)
 
     def prox(self, v, t):
-        return jnp.clip(v, self.lo, self.hi)
+        return jnp.clip(v, self.lo.astype(v.dtype), self.hi.astype(v.dtype))
 
 
 class Support(Prior):
@@ -157,7 +157,7 @@ class TV(Prior):
         return jnp.clip(p, -1.0, 1.0)
 
     def prox(self, v, t, inner: Prior | None = None):
-        lam = t * self.weight
+        lam = jnp.asarray(t * self.weight, v.dtype)
         primal = (lambda y: y) if inner is None else (lambda y: inner.prox(y, t))
         # FGP: dual variable p with |p| ≤ 1, x(p) = P(v + λ div p); step 1/(12 λ) (‖∇‖² ≤ 12)
         safe = jnp.where(lam > 0, lam, 1.0)

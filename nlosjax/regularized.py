@@ -130,7 +130,7 @@ def _gram_setup(meas, grid, falloff, interp, kernel, kernel_options, pair_chunk,
                pair_chunk=pair_chunk)
     k = timer("kernel", gram_kernel, meas, grid, kernel, falloff=falloff, interp=interp,
               kernel_options=kernel_options, pair_chunk=pair_chunk)
-    G = k.operator(grid)
+    G = k.operator(grid, dtype=bp.dtype)
     return bp.astype(G.kernel_hat.real.dtype), G, k
 
 
@@ -208,12 +208,12 @@ def _full_poisson(meas, grid, *, interp="linear", dark=None, l1=0.0, rtol=1e-4, 
     """Poisson likelihood with dark counts on the full operator, x ≥ 0, by EM (MLEM).
 
     ``dark``: expected dark + background counts per bin (scalar or (n_pairs, n_bins)); default
-    ``1e-3`` of the mean count, a floor that keeps the likelihood finite. ``l1`` (absolute, in
+    ``1e-3`` of the mean count (at least 1e-6), a floor that keeps the likelihood finite. ``l1`` (absolute, in
     counts) adds a sparsity term by one-step-late EM.
     """
     data = meas.data
     if dark is None:
-        dark = 1e-3 * jnp.maximum(jnp.mean(data), jnp.finfo(data.dtype).tiny)
+        dark = jnp.maximum(1e-3 * jnp.mean(data), 1e-6)
     dark = jnp.asarray(dark, data.dtype)
     if float(jnp.min(dark)) <= 0:
         raise ValueError("dark: expected positive dark counts per bin (the likelihood needs "

@@ -13,8 +13,9 @@ objective history. No jaxopt type appears in this API.
 * :class:`ADMM`: for a :class:`~nlosjax.gram.GramOperator`. On the padded grid every operator
   is a circular convolution, so the x-update ``(μ₀CᵀC + μ₁I + μ₂ΣDᵢᵀDᵢ)u = r`` is solved
   exactly by one ``rfftn`` pair. Its unknown is ``u = d(z)·x`` (the quantity the convolution
-  acts on): priors act on ``u``, and the solution is returned as ``x = u/d``. With the
-  alternative Gram ``d = z⁻²``; with ``d ≡ 1`` both solvers solve the same problem.
+  acts on); separable priors (non-negativity, L1, box, support) still act on ``x`` exactly
+  (their prox is rescaled per voxel), while TV acts on ``u``; the solution is returned as
+  ``x = u/d``. With ``d ≡ 1``, or without TV, both solvers solve the same problem.
 """
 
 from __future__ import annotations
@@ -217,7 +218,7 @@ class ADMM(eqx.Module):
         w = [2.0 - 2.0 * jnp.cos(2 * jnp.pi * jnp.fft.fftfreq(f[0]))[:, None, None],
              2.0 - 2.0 * jnp.cos(2 * jnp.pi * jnp.fft.fftfreq(f[1]))[None, :, None],
              2.0 - 2.0 * jnp.cos(2 * jnp.pi * jnp.fft.rfftfreq(f[2]))[None, None, :]]
-        dtd = w[0] + w[1] + w[2]
+        dtd = (w[0] + w[1] + w[2]).astype(problem.b.dtype)  # fftfreq is float64 under x64
         n = G.vol_shape
         support = jnp.zeros(f, bool).at[:n[0], :n[1], :n[2]].set(True)
         # TV counts the differences between neighbours inside the volume only (Neumann, as
@@ -270,13 +271,21 @@ class ADMM(eqx.Module):
         # z1: separable priors (scaled by 1/kmax² through the data scaling) and the support
         v1 = u + c["y1"]
         t1 = 1.0 / (mu * kmax**2)
-        z1 = v1 if seps is None else seps.prox(v1, t1)
+        # separable priors act on x = u/d exactly: argmin_z ½‖z − v‖² + tΓ(z/d) is, per voxel,
+        # z = d·prox_{(t/d²)Γ}(v/d)
+        if seps is not None:
+            n = G.vol_shape
+            d = jnp.ones(f, u.dtype).at[:n[0], :n[1], :n[2]].set(
+                jnp.broadcast_to(G.weight[None, None, :], n))
+            z1 = d * seps.prox(v1 / d, t1 / d**2)
+        else:
+            z1 = v1
         z1 = jnp.where(support, z1, 0.0)
         # z2: TV shrinkage
         gu = self._grad(u)
         if tv is not None:
             v2 = gu + c["y2"]
-            k = tv.weight / (mu2 * kmax**2)
+            k = jnp.asarray(tv.weight / (mu2 * kmax**2), u.dtype)
             if tv.isotropic:
                 nrm = jnp.sqrt(jnp.sum(jnp.where(inner, v2, 0.0) ** 2, axis=0, keepdims=True))
                 z2 = v2 * jnp.maximum(1.0 - k / jnp.maximum(nrm, 1e-30), 0.0)
@@ -382,11 +391,15 @@ def _value(solver, carry, problem):
 
 def _objective(solver, problem, x):
     if isinstance(solver, ADMM):
-        # priors act on u = d·x in ADMM
+        # ADMM's TV acts on u = d·x, its separable terms on x
         G = problem.op
-        u = x * G.weight[None, None, :]
+        tv, seps = ADMM._parts(problem.prior)
         v = problem.data_term(x)
-        return v if problem.prior is None else v + problem.prior.value(u)
+        if seps is not None:
+            v = v + seps.value(x)
+        if tv is not None:
+            v = v + tv.value(x * G.weight[None, None, :])
+        return v
     return problem.objective(x)
 
 
@@ -406,7 +419,7 @@ def solve(solver, problem: LeastSquares, x0=None, *, unroll: bool = False) -> So
         k, carry, hist = state
         new = solver.step(problem, carry)
         obj = _objective(solver, problem, _value(solver, new, problem))
-        return k + 1, new, hist.at[k].set(obj)
+        return k + 1, new, hist.at[k].set(obj.astype(hist.dtype))
 
     if unroll:
         def scan_body(state, _):

@@ -4,9 +4,9 @@ Cases (issue 2):
   (a) confocal 64×64 scan, 512 bins, into 64³ voxels;
   (b) exhaustive 5D 16²×16² into 32³;
   (c) exhaustive 5D 16²×16² into 64³ (the memory case: must stay under 2 GB peak);
-each for nearest and linear interpolation, backprojection and forward model. The baseline is
-the naive form: a plain ``lax.scan`` over scan points gathering one bin per voxel from an
-(N, 3) ... no: from three separate coordinate arrays (the fast naive layout).
+each for nearest and linear interpolation, backprojection and forward model. The baseline
+(case a) is the naive form: a plain ``lax.scan`` over scan points gathering one bin per voxel,
+with three separate coordinate arrays (the faster of the naive layouts).
 
 Run:  python benchmarks/bench_operators.py [--quick] [--cases a,b,c]
 """
@@ -38,7 +38,8 @@ def machine() -> str:
         pass
     import os
 
-    return f"{dev.platform}:{dev.device_kind} | {cpu} | {os.cpu_count()} cores | jax {jax.__version__}"
+    return (f"{dev.platform}:{dev.device_kind} | {cpu} | {os.cpu_count()} cores | "
+            f"jax {jax.__version__}")
 
 
 def peak_rss_mb() -> float:
@@ -96,7 +97,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--cases", default="a,b,c")
     ap.add_argument("--repeat", type=int, default=2)
-    ap.add_argument("--chunk", type=int, default=None, help="pair_chunk (default: the library default)")
+    ap.add_argument("--chunk", type=int, default=None,
+                    help="pair_chunk (default: the library default)")
     ap.add_argument("--skip-forward", action="store_true")
     args = ap.parse_args()
     print(f"machine: {machine()}")
@@ -112,7 +114,7 @@ def main():
             print(f"{name:<5}{'naive-bp':<10}{'nearest':<9}{c:>10.2f}{r:>9.3f}{updates / r:>12.3e}"
                   f"{peak_rss_mb():>13.0f}")
         for interp in ("nearest", "linear"):
-            def bp(d, interp=interp):
+            def bp(d, interp=interp, scan=scan, t=t, grid=grid):
                 return nj.backproject_data(scan, t, d, grid, falloff=True, interp=interp,
                                            pair_chunk=args.chunk)
 
@@ -122,7 +124,7 @@ def main():
             if args.skip_forward:
                 continue
 
-            def fwd(x, interp=interp):
+            def fwd(x, interp=interp, scan=scan, t=t, grid=grid):
                 return nj.forward(scan, t, grid, x, falloff=True, interp=interp,
                                   pair_chunk=args.chunk)
 

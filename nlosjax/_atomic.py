@@ -1,4 +1,4 @@
-"""Atomic file writes (stdlib only, usable by the core): temporary file beside the target, then rename.
+"""Atomic file writes (stdlib only, usable by the core): a temporary file, then a rename.
 
 A crash or Ctrl-C part-way leaves either the old file or none, never a half-written one.
 """

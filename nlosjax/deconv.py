@@ -109,6 +109,39 @@ def _check_solver(solver):
     return solver
 
 
+FAST_BP = ("auto", True, False)
+
+
+def gram_backprojection(meas: Measurement, grid: VolumeGrid, *, falloff, interp, pair_chunk,
+                        fast="auto", timer=None):
+    """The right-hand side ``ρ_bp`` of the gram-* methods, and which path computed it.
+
+    ``fast="auto"`` uses the O(n³ log n) confocal backprojection of ``nlosjax.baselines``
+    (exact up to resampling, ≤ 1 %) when it applies — confocal scan on a planar wall, regular
+    grid, the alternative backprojection (``falloff=False``) — and the exact voxel-driven
+    operator otherwise; ``fast=True`` insists (error if it does not apply), ``False`` never.
+    Returns ``(volume, path)`` with ``path`` ``"fast-confocal"`` or ``"voxel"``.
+    """
+    if fast not in FAST_BP:
+        raise ValueError(f"fast_bp: expected 'auto', True or False, got {fast!r}")
+    use = False
+    if fast is not False and not falloff:
+        try:
+            from .baselines import fast_backprojection_applies, fast_confocal_backproject
+        except ImportError:
+            fast_backprojection_applies = None
+        if fast_backprojection_applies is not None:
+            use = bool(fast_backprojection_applies(meas.scan, grid))
+    if fast is True and not use:
+        raise ValueError("fast_bp: the fast confocal backprojection needs a confocal scan on a "
+                         "planar wall, a regular grid and falloff=False")
+    if use:
+        return timer("backprojection", fast_confocal_backproject, meas, grid, falloff=False,
+                     interp=interp), "fast-confocal"
+    return timer("backprojection", backproject, meas, grid, falloff=falloff, interp=interp,
+                 pair_chunk=pair_chunk), "voxel"
+
+
 def _check_positive(name, v):
     v = float(v)
     if not v > 0:
@@ -118,27 +151,28 @@ def _check_positive(name, v):
 
 @register_method("gram-wiener")
 def _gram_wiener(meas, grid, *, falloff=False, interp="linear", kernel="sampled", snr=100.0,
-                 kernel_options=None, pair_chunk=None, timer=None):
+                 fast_bp="auto", kernel_options=None, pair_chunk=None, timer=None):
     """One backprojection and a Wiener deconvolution with the Gram kernel."""
     snr = _check_positive("snr", snr)
-    bp = timer("backprojection", backproject, meas, grid, falloff=falloff, interp=interp,
-               pair_chunk=pair_chunk)
+    bp, path = gram_backprojection(meas, grid, falloff=falloff, interp=interp,
+                                   pair_chunk=pair_chunk, fast=fast_bp, timer=timer)
     k = timer("kernel", gram_kernel, meas, grid, kernel, falloff=falloff, interp=interp,
               kernel_options=kernel_options, pair_chunk=pair_chunk)
     G = k.operator(grid, dtype=bp.dtype)
     rho = timer("deconvolution", wiener, G, bp.astype(G.kernel_hat.real.dtype), 1.0 / snr)
-    return rho, {"options": dict(falloff=falloff, interp=interp, kernel=k.method, snr=snr),
+    return rho, {"options": dict(falloff=falloff, interp=interp, kernel=k.method, snr=snr,
+                                 fast_bp=fast_bp), "backprojection": path,
                  "kernel_info": {kk: v for kk, v in k.info.items() if not isinstance(v, list)}}
 
 
 @register_method("gram-cg")
 def _gram_cg(meas, grid, *, falloff=False, interp="linear", kernel="sampled", rtol=1e-4,
-             max_steps=50, solver="lsmr", warm_start=None, snr=100.0, kernel_options=None,
-             pair_chunk=None, timer=None):
-    """One backprojection and CG on the normal equations of P2 (``warm_start="wiener"``)."""
+             max_steps=50, solver="lsmr", warm_start=None, snr=100.0, fast_bp="auto",
+             kernel_options=None, pair_chunk=None, timer=None):
+    """One backprojection and the least-squares solve of P2 (``warm_start="wiener"``)."""
     rtol = _check_positive("rtol", rtol)
-    bp = timer("backprojection", backproject, meas, grid, falloff=falloff, interp=interp,
-               pair_chunk=pair_chunk)
+    bp, path = gram_backprojection(meas, grid, falloff=falloff, interp=interp,
+                                   pair_chunk=pair_chunk, fast=fast_bp, timer=timer)
     k = timer("kernel", gram_kernel, meas, grid, kernel, falloff=falloff, interp=interp,
               kernel_options=kernel_options, pair_chunk=pair_chunk)
     G = k.operator(grid, dtype=bp.dtype)
@@ -152,7 +186,8 @@ def _gram_cg(meas, grid, *, falloff=False, interp="linear", kernel="sampled", rt
                       _check_solver(solver))
     return rho, {"options": dict(falloff=falloff, interp=interp, kernel=k.method, rtol=rtol,
                                  max_steps=int(max_steps), solver=solver,
-                                 warm_start=warm_start),
+                                 warm_start=warm_start, fast_bp=fast_bp),
+                 "backprojection": path,
                  **_info(info),
                  "kernel_info": {kk: v for kk, v in k.info.items() if not isinstance(v, list)}}
 

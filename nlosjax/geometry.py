@@ -199,7 +199,8 @@ class Scan(eqx.Module):
     # -- derived ------------------------------------------------------------------------------
     @property
     def n_lasers(self) -> int:
-        return self.sensor_points.shape[0] if self.laser_points is None else self.laser_points.shape[0]
+        pts = self.sensor_points if self.laser_points is None else self.laser_points
+        return pts.shape[0]
 
     @property
     def n_sensors(self) -> int:
@@ -273,8 +274,8 @@ class VolumeGrid(eqx.Module):
     ``[x, y, z]``.
     """
 
-    lo: Float[Array, "3"]
-    hi: Float[Array, "3"]
+    lo: Float[Array, 3]
+    hi: Float[Array, 3]
     shape: tuple[int, int, int] = eqx.field(static=True)
 
     def __init__(self, lo, hi, shape):
@@ -304,7 +305,7 @@ class VolumeGrid(eqx.Module):
         return int(np.prod(self.shape))
 
     @property
-    def voxel_size(self) -> Float[Array, "3"]:
+    def voxel_size(self) -> Float[Array, 3]:
         return (self.hi - self.lo) / jnp.asarray(self.shape, dtype=self.lo.dtype)
 
     def axes(self, dtype=None):
@@ -320,4 +321,5 @@ class VolumeGrid(eqx.Module):
         return jnp.stack([X, Y, Z], axis=-1)
 
     def astype(self, dtype) -> VolumeGrid:
-        return eqx.tree_at(lambda g: (g.lo, g.hi), self, (self.lo.astype(dtype), self.hi.astype(dtype)))
+        return eqx.tree_at(lambda g: (g.lo, g.hi), self,
+                           (self.lo.astype(dtype), self.hi.astype(dtype)))

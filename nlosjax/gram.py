@@ -68,7 +68,7 @@ def fast_len(n: int) -> int:
 
 
 def _snap(grid: VolumeGrid, point) -> np.ndarray:
-    """Centre of the lattice voxel (of ``grid``'s lattice, possibly outside it) nearest ``point``."""
+    """Centre of the voxel of ``grid``'s lattice (possibly outside it) nearest ``point``."""
     lo, h = np.asarray(grid.lo, np.float64), np.asarray(grid.voxel_size, np.float64)
     idx = np.round((np.asarray(point, np.float64) - lo) / h - 0.5)
     return lo + (idx + 0.5) * h

@@ -296,7 +296,7 @@ def fitted_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: bool
         converged = converged and bool(info["converged"])
         if per_depth_gain:
             # the n_z gains by Gauss–Newton (a small dense problem) with the kernel fixed
-            gs = optx.least_squares(lambda g_, _: residual((f, g_), None),
+            gs = optx.least_squares(lambda g_, _, f=f: residual((f, g_), None),
                                     optx.GaussNewton(rtol=1e-6, atol=1e-9), g,
                                     max_steps=20, throw=False)
             g = gs.value

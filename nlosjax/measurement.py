@@ -36,7 +36,8 @@ class Measurement(eqx.Module):
 
     def __init__(self, scan, time, data, meta=None):
         if not isinstance(scan, Scan):
-            raise ValueError(f"Measurement.scan: expected a nlosjax.Scan, got {type(scan).__name__}")
+            raise ValueError(
+                f"Measurement.scan: expected a nlosjax.Scan, got {type(scan).__name__}")
         if not isinstance(time, TimeAxis):
             raise ValueError(
                 f"Measurement.time: expected a nlosjax.TimeAxis, got {type(time).__name__}"

@@ -18,10 +18,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .deconv import _check_positive, gram_kernel, wiener
+from .deconv import _check_positive, gram_backprojection, gram_kernel, wiener
 from .geometry import Scan, TimeAxis, VolumeGrid
 from .gram import GramOperator
-from .operators import backproject, backproject_data, forward
+from .operators import backproject_data, forward
 from .priors import make_prior
 from .reconstruction import register_method
 from .solvers import ADMM, FISTA, MLEM, LeastSquares, power_iteration, solve
@@ -125,13 +125,14 @@ def _sol_info(sol):
             "objective": [float(v) for v in hist[:n]]}
 
 
-def _gram_setup(meas, grid, falloff, interp, kernel, kernel_options, pair_chunk, timer):
-    bp = timer("backprojection", backproject, meas, grid, falloff=falloff, interp=interp,
-               pair_chunk=pair_chunk)
+def _gram_setup(meas, grid, falloff, interp, kernel, kernel_options, pair_chunk, timer,
+                fast_bp="auto"):
+    bp, path = gram_backprojection(meas, grid, falloff=falloff, interp=interp,
+                                   pair_chunk=pair_chunk, fast=fast_bp, timer=timer)
     k = timer("kernel", gram_kernel, meas, grid, kernel, falloff=falloff, interp=interp,
               kernel_options=kernel_options, pair_chunk=pair_chunk)
     G = k.operator(grid, dtype=bp.dtype)
-    return bp.astype(G.kernel_hat.real.dtype), G, k
+    return bp.astype(G.kernel_hat.real.dtype), G, k, path
 
 
 def _warm(G, b, warm_start, snr, timer):
@@ -143,9 +144,10 @@ def _warm(G, b, warm_start, snr, timer):
 
 
 def _gram_regularised(name, solver, meas, grid, falloff, interp, kernel, prior_opts, warm_start,
-                      snr, kernel_options, pair_chunk, timer, extra):
+                      snr, kernel_options, pair_chunk, timer, extra, fast_bp):
     prior = _prior(*prior_opts)
-    b, G, k = _gram_setup(meas, grid, falloff, interp, kernel, kernel_options, pair_chunk, timer)
+    b, G, k, path = _gram_setup(meas, grid, falloff, interp, kernel, kernel_options, pair_chunk,
+                                timer, fast_bp)
     x0 = _warm(G, b, warm_start, snr, timer)
     run = jax.jit(lambda G, b, x0: solve_regularised(G, b, prior, solver, x0))
     x, sol = timer("deconvolution", run, G, b, x0)
@@ -155,15 +157,16 @@ def _gram_regularised(name, solver, meas, grid, falloff, interp, kernel, prior_o
     return x, {"options": dict(falloff=falloff, interp=interp, kernel=k.method, nonneg=nonneg,
                                l1=l1, tv=tv, tv_isotropic=tv_isotropic,
                                tv_iterations=tv_iterations, rtol=solver.rtol,
-                               max_steps=solver.max_steps, warm_start=warm_start, **extra),
-               **info}
+                               max_steps=solver.max_steps, warm_start=warm_start,
+                               fast_bp=fast_bp, **extra),
+               "backprojection": path, **info}
 
 
 @register_method("gram-fista")
 def _gram_fista(meas, grid, *, falloff=False, interp="linear", kernel="sampled", nonneg=True,
                 l1=0.0, tv=0.0, tv_isotropic=True, tv_iterations=30, rtol=1e-4, max_steps=200,
-                stepsize="power", warm_start=None, snr=100.0, kernel_options=None,
-                pair_chunk=None, timer=None):
+                stepsize="power", warm_start=None, snr=100.0, fast_bp="auto",
+                kernel_options=None, pair_chunk=None, timer=None):
     """Regularised Gram deconvolution by FISTA (priors on the albedo exactly)."""
     if stepsize not in ("power", "backtracking") and not isinstance(stepsize, int | float):
         raise ValueError(f"stepsize: expected 'power', 'backtracking' or a number, got "
@@ -172,21 +175,22 @@ def _gram_fista(meas, grid, *, falloff=False, interp="linear", kernel="sampled",
                    stepsize=stepsize)
     return _gram_regularised("gram-fista", solver, meas, grid, falloff, interp, kernel,
                              (nonneg, l1, tv, tv_isotropic, tv_iterations), warm_start, snr,
-                             kernel_options, pair_chunk, timer, {"stepsize": stepsize})
+                             kernel_options, pair_chunk, timer, {"stepsize": stepsize}, fast_bp)
 
 
 @register_method("gram-admm")
 def _gram_admm(meas, grid, *, falloff=False, interp="linear", kernel="sampled", nonneg=True,
                l1=0.0, tv=0.0, tv_isotropic=True, tv_iterations=30, rtol=1e-4, max_steps=1000,
-               mu=0.05, adapt=True, warm_start=None, snr=100.0, kernel_options=None,
-               pair_chunk=None, timer=None):
+               mu=0.05, adapt=True, warm_start=None, snr=100.0, fast_bp="auto",
+               kernel_options=None, pair_chunk=None, timer=None):
     """Regularised Gram deconvolution by ADMM with the exact Fourier-domain x-update (priors
     act on the depth-weighted albedo ``u = d(z)ρ``; see :class:`nlosjax.solvers.ADMM`)."""
     solver = ADMM(rtol=_check_positive("rtol", rtol), max_steps=int(max_steps),
                   mu=_check_positive("mu", mu), adapt=bool(adapt))
     return _gram_regularised("gram-admm", solver, meas, grid, falloff, interp, kernel,
                              (nonneg, l1, tv, tv_isotropic, 1), warm_start, snr,
-                             kernel_options, pair_chunk, timer, {"mu": mu, "adapt": adapt})
+                             kernel_options, pair_chunk, timer, {"mu": mu, "adapt": adapt},
+                             fast_bp)
 
 
 @register_method("full-fista")
@@ -208,8 +212,8 @@ def _full_poisson(meas, grid, *, interp="linear", dark=None, l1=0.0, rtol=1e-4, 
     """Poisson likelihood with dark counts on the full operator, x ≥ 0, by EM (MLEM).
 
     ``dark``: expected dark + background counts per bin (scalar or (n_pairs, n_bins)); default
-    ``1e-3`` of the mean count (at least 1e-6), a floor that keeps the likelihood finite. ``l1`` (absolute, in
-    counts) adds a sparsity term by one-step-late EM.
+    ``1e-3`` of the mean count (at least 1e-6), a floor that keeps the likelihood finite.
+    ``l1`` (absolute, in counts) adds a sparsity term by one-step-late EM.
     """
     data = meas.data
     if dark is None:

@@ -56,7 +56,8 @@ def test_time_cropping_changes_nothing_but_the_work():
 
 def test_reachable_bins_bound_is_conservative():
     grid = nj.VolumeGrid([-0.1, -0.1, 0.3], [0.1, 0.1, 0.4], (4, 4, 4))
-    scan = nj.Scan.exhaustive(nj.Scan.grid((0, 0), 0.6, (3, 3)), nj.Scan.grid((0.1, 0), 0.4, (2, 2)))
+    scan = nj.Scan.exhaustive(nj.Scan.grid((0, 0), 0.6, (3, 3)),
+                              nj.Scan.grid((0.1, 0), 0.4, (2, 2)))
     t = nj.TimeAxis(0.0, 0.005, 400)
     start, stop = reachable_bins(scan, t, grid)
     c = np.asarray(grid.centers()).reshape(-1, 3)

@@ -9,8 +9,8 @@ import pytest
 import nlosjax as nj
 from nlosjax.gram import GramOperator
 from nlosjax.linsolve import lsmr
-from nlosjax.solvers import ADMM, FISTA, LeastSquares, solve
 from nlosjax.priors import make_prior
+from nlosjax.solvers import ADMM, FISTA, LeastSquares, solve
 
 FAST = {
     "bp": {},

@@ -15,27 +15,16 @@ Run:  python benchmarks/bench_device.py [--quick]
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import time
 
 import numpy as np
 
 import nlosjax.device as dev
+from nlosjax._platform import describe
 
 
 def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return (f"{cpu} | {os.cpu_count()} cores | {platform.system()} | python "
-            f"{platform.python_version()} | numpy {np.__version__}")
+    return describe(jax_device=False)
 
 
 def best(fn, repeat=3):

@@ -14,15 +14,14 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 
 import nlosjax as nj
 from nlosjax import metrics
+from nlosjax._platform import describe
 from nlosjax.simulate import SpadNoise, simulate_measurement
 from nlosjax.simulate.scenes import Scene, letter_s, load_mesh, place_mesh
 
@@ -31,14 +30,7 @@ DATA = Path(os.environ.get("NLOSJAX_DATA", Path(__file__).resolve().parents[2] /
 
 
 def machine() -> str:
-    cpu = platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f
-                       if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"{jax.devices()[0]} | {cpu} | {os.cpu_count()} cores | jax {jax.__version__}"
+    return describe(jax_device=True)
 
 
 def scene(name):

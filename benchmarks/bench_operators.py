@@ -14,7 +14,6 @@ Run:  python benchmarks/bench_operators.py [--quick] [--cases a,b,c]
 from __future__ import annotations
 
 import argparse
-import platform
 import resource
 import time
 
@@ -23,23 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 
 import nlosjax as nj
+from nlosjax._platform import describe
 
 
 def machine() -> str:
-    dev = jax.devices()[0]
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    import os
-
-    return (f"{dev.platform}:{dev.device_kind} | {cpu} | {os.cpu_count()} cores | "
-            f"jax {jax.__version__}")
+    return describe(jax_device=True)
 
 
 def peak_rss_mb() -> float:

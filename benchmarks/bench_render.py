@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import time
 from pathlib import Path
 
@@ -22,25 +21,11 @@ import numpy as np
 
 import nlosjax as nj
 from nlosjax import simulate as sim
+from nlosjax._platform import describe
 
 
 def machine() -> str:
-    dev = jax.devices()[0]
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not on Linux
-        cores = os.cpu_count()
-    return (f"{dev.platform}:{dev.device_kind} | {cpu} | {cores} cores usable "
-            f"({os.cpu_count()} online) | jax {jax.__version__}")
+    return describe(jax_device=True)
 
 
 def timeit(fn, repeat):

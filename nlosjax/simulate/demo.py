@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import platform
 import time
 from pathlib import Path
 
@@ -22,6 +20,7 @@ import jax
 import numpy as np
 
 from .. import metrics
+from .._platform import cpu_count, cpu_model
 from ..geometry import Scan, TimeAxis, VolumeGrid
 from ..io.atomic import atomic_path, write_text_atomic
 from .noise import SpadNoise
@@ -91,15 +90,15 @@ def demo_setup(cfg: DemoConfig = DemoConfig()):
     return demo_scene(), scan, time_axis, grid
 
 
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+# iteration caps that keep the whole demo under two minutes on 2 CPU cores; every other option
+# is the method's default (the table is a quick look, not a converged benchmark)
+DEMO_OPTIONS = {
+    "gram-admm": {"max_steps": 150},
+    "gram-fista": {"max_steps": 100},
+    "full-cg": {"max_steps": 20},
+    "full-fista": {"max_steps": 15},
+    "full-poisson": {"max_steps": 20},
+}
 
 
 def _methods(names=None):
@@ -247,11 +246,11 @@ def run_demo(out="nlosjax-demo", cfg: DemoConfig = DemoConfig(), methods=None, *
         row = {"method": name}
         res = None
         try:
-            res = reconstruct(meas, grid, method=name)
+            res = reconstruct(meas, grid, method=name, **DEMO_OPTIONS.get(name, {}))
             row["time_s"] = float(res.info.get("time_total_s", np.nan))
             if warm and row["time_s"] <= warm_max_s:
                 t1 = time.perf_counter()
-                res = reconstruct(meas, grid, method=name)
+                res = reconstruct(meas, grid, method=name, **DEMO_OPTIONS.get(name, {}))
                 jax.block_until_ready(res.albedo)
                 row["warm_s"] = time.perf_counter() - t1
             albedo = np.asarray(res.albedo, np.float64)
@@ -284,9 +283,8 @@ def run_demo(out="nlosjax-demo", cfg: DemoConfig = DemoConfig(), methods=None, *
         "n_bins": time_axis.n_bins, "grid_lo_m": np.asarray(grid.lo, float).tolist(),
         "grid_hi_m": np.asarray(grid.hi, float).tolist(), "grid_shape": list(grid.shape),
         "n_samples": cfg.n_samples, "noise": repr(cfg.noise), "seed": cfg.seed,
-        "render_s": t_render, "device": str(jax.devices()[0]), "cpu": _cpu_model(),
-        "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
-        else os.cpu_count(),
+        "render_s": t_render, "device": str(jax.devices()[0]), "cpu": cpu_model(),
+        "cores": cpu_count(),
     }
     total = time.perf_counter() - t_start
     text = (f"nlosjax demo ({scene.name}); wall times in s (first call with compilation, "

@@ -30,6 +30,7 @@ import numpy as np
 from .. import _validate as V
 from ..geometry import Scan, TimeAxis
 from ..measurement import Measurement
+from ..operators import _chunks as _op_chunks
 
 __all__ = ["render_points", "render_mesh", "render_samples", "simulate_measurement",
            "visibility_mask"]
@@ -87,11 +88,7 @@ def _scatter_pair(leg_l, leg_s, weight, t0, bw, n_bins):
 
 def _chunks(x, chunk):
     """Pad axis 0 of ``x`` (with copies of its first row) to a multiple of ``chunk``."""
-    n = x.shape[0]
-    m = -(-n // chunk) * chunk
-    if m != n:
-        x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (m - n,) + x.shape[1:])], axis=0)
-    return x.reshape((m // chunk, chunk) + x.shape[1:])
+    return _op_chunks(x, chunk, x[0])
 
 
 def _render_block(kind, wall, pts, weight, mask, t0, bw, n_bins, cosines, chunk):

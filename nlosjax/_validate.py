@@ -23,8 +23,8 @@ def values(x):
     Value checks use numpy: a jnp operation on a concrete array inside ``jit`` is staged and
     returns a tracer, which cannot be tested with ``if``.
     """
-    if x is None or not is_concrete(x):
-        return None
+    if x is None or not is_concrete(x) or not getattr(x, "is_fully_addressable", True):
+        return None  # a tracer, or a multi-host array whose shards live in other processes
     return np.asarray(x)
 
 

@@ -407,6 +407,14 @@ def backproject_data(scan: Scan, time: TimeAxis, data, grid: VolumeGrid, *, fall
     if data.shape != (scan.n_pairs, time.n_bins):
         raise ValueError(f"data: expected shape (n_pairs, n_bins) = {(scan.n_pairs, time.n_bins)}"
                          f", got {tuple(data.shape)}")
+    from .distributed.operators import data_pair_axis  # inside: no import cycle
+
+    if data_pair_axis(data) is not None:  # data sharded over pairs: run sharded, as placed
+        from .distributed import operators as _dist
+
+        return _dist.backproject_data(scan, time, data, grid, falloff=falloff, interp=interp,
+                                      cosines=cosines, pair_chunk=pair_chunk,
+                                      voxel_chunk=voxel_chunk, dtype=dtype)
     dtype = _resolve_dtype(data, dtype)
     return _backproject(scan, time, data.astype(dtype), grid, bool(falloff), interp,
                         bool(cosines), BACKPROJECT_CHUNK if pair_chunk is None else int(pair_chunk),

@@ -229,6 +229,11 @@ class ADMM(eqx.Module):
         return G, K, dtd, (support, inner), window, b, kmax
 
     @staticmethod
+    def _diag_solve(r, den, f):
+        """``r ↦ F⁻¹(F(r)/den)``: the exact x-update (a hook for the sharded ADMM)."""
+        return jnp.fft.irfftn(jnp.fft.rfftn(r) / den, s=f)
+
+    @staticmethod
     def _conv(K, u, conj=False, shape=None):
         k = jnp.conj(K) if conj else K
         return jnp.fft.irfftn(jnp.fft.rfftn(u) * k, s=shape)
@@ -263,7 +268,7 @@ class ADMM(eqx.Module):
         if tv is not None:
             r = r + mu2 * self._grad_t(c["z2"] - c["y2"])
         den = mu * jnp.abs(K) ** 2 + mu + mu2 * dtd
-        u = jnp.fft.irfftn(jnp.fft.rfftn(r) / den, s=f)
+        u = self._diag_solve(r, den, f)
         Cu = self._conv(K, u, shape=f)
         # z0: ½‖E z₀ − b‖² + μ/2‖z₀ − v‖², elementwise
         v0 = Cu + c["y0"]

@@ -1,0 +1,20 @@
+"""Start the multi-device helper scripts of tests/distributed together, once per session."""
+
+from __future__ import annotations
+
+import pytest
+from _dist_common import Script, free_port
+
+
+@pytest.fixture(scope="session")
+def scripts():
+    started = {"ops": Script("check_operators.py", devices=8),
+               "gram": Script("check_gram.py", devices=8)}
+    port = free_port()
+    for pid in (0, 1):
+        started[f"host{pid}"] = Script("mh_worker.py", port, pid, devices=2, timeout=240)
+    yield started
+    for s in started.values():
+        if s.proc.poll() is None:
+            s.proc.kill()
+            s.proc.communicate()

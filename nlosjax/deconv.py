@@ -75,6 +75,25 @@ def gram_cg(G: GramOperator, b, rtol, max_steps, x0=None, solver="lsmr"):
                      preconditioner=G.precondition)
 
 
+@functools.partial(jax.jit, static_argnames=("interp", "max_steps", "pair_chunk", "solver"))
+def _full_run(scan, time, grid, data, x0, rtol, *, interp, max_steps, pair_chunk, solver):
+    # module level, geometry as arguments: repeated calls reuse the compiled solve
+    opts = dict(falloff=True, interp=interp, pair_chunk=pair_chunk)
+    x_like = jnp.zeros(grid.shape, data.dtype)
+
+    def A(x):
+        return forward(scan, time, grid, x, **opts)
+
+    if solver == "lsmr":
+        return lsmr(A, data, x_like, rtol=rtol, max_steps=max_steps, x0=x0)
+
+    def normal(x):
+        return backproject_data(scan, time, A(x), grid, **opts)
+
+    rhs = backproject_data(scan, time, data, grid, **opts)
+    return cg_normal(normal, rhs, rtol=rtol, max_steps=max_steps, x0=x0)
+
+
 def full_cg(meas: Measurement, grid: VolumeGrid, *, interp="linear", rtol=1e-4, max_steps=50,
             pair_chunk=None, x0=None, solver="lsmr"):
     """Least squares ``argmin ‖i − A ρ‖`` (problem P1, falloff on); returns ``(ρ, info)``.
@@ -82,25 +101,8 @@ def full_cg(meas: Measurement, grid: VolumeGrid, *, interp="linear", rtol=1e-4, 
     A forward model and a backprojection every iteration; ``solver`` as :func:`gram_cg`
     (``"cg"``: plain CG on ``AᵀA ρ = Aᵀi``).
     """
-    scan, time = meas.scan, meas.time
-    opts = dict(falloff=True, interp=interp, pair_chunk=pair_chunk)
-    x_like = jnp.zeros(grid.shape, meas.data.dtype)
-
-    @jax.jit
-    def run(data, x0):
-        def A(x):
-            return forward(scan, time, grid, x, **opts)
-
-        if solver == "lsmr":
-            return lsmr(A, data, x_like, rtol=rtol, max_steps=max_steps, x0=x0)
-
-        def normal(x):
-            return backproject_data(scan, time, A(x), grid, **opts)
-
-        rhs = backproject_data(scan, time, data, grid, **opts)
-        return cg_normal(normal, rhs, rtol=rtol, max_steps=max_steps, x0=x0)
-
-    return run(meas.data, x0)
+    return _full_run(meas.scan, meas.time, grid, meas.data, x0, rtol, interp=interp,
+                     max_steps=int(max_steps), pair_chunk=pair_chunk, solver=solver)
 
 
 def _check_solver(solver):

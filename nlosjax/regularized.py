@@ -109,6 +109,10 @@ def solve_regularised(op, b, prior, solver, x0=None):
     return unscale(sol.value), sol
 
 
+# one compiled program per (operator, prior, solver) structure, reused across calls
+_solve_regularised = jax.jit(solve_regularised)
+
+
 def _prior(nonneg, l1, tv, tv_isotropic, tv_iterations):
     for name, v in (("l1", l1), ("tv", tv)):
         if float(v) < 0:
@@ -149,8 +153,7 @@ def _gram_regularised(name, solver, meas, grid, falloff, interp, kernel, prior_o
     b, G, k, path = _gram_setup(meas, grid, falloff, interp, kernel, kernel_options, pair_chunk,
                                 timer, fast_bp)
     x0 = _warm(G, b, warm_start, snr, timer)
-    run = jax.jit(lambda G, b, x0: solve_regularised(G, b, prior, solver, x0))
-    x, sol = timer("deconvolution", run, G, b, x0)
+    x, sol = timer("deconvolution", _solve_regularised, G, b, prior, solver, x0)
     info = _sol_info(sol)
     info["time_per_iteration_s"] = timer.times["time_deconvolution_s"] / max(info["iterations"], 1)
     nonneg, l1, tv, tv_isotropic, tv_iterations = prior_opts
@@ -200,10 +203,19 @@ def _full_fista(meas, grid, *, interp="linear", nonneg=True, l1=0.0, tv=0.0, tv_
     prior = _prior(nonneg, l1, tv, tv_isotropic, tv_iterations)
     A = FullOperator(meas.scan, meas.time, grid, interp, pair_chunk)
     solver = FISTA(rtol=_check_positive("rtol", rtol), max_steps=int(max_steps))
-    run = jax.jit(lambda A, data: solve_regularised(A, data, prior, solver))
-    x, sol = timer("solve", run, A, meas.data)
+    x, sol = timer("solve", _solve_regularised, A, meas.data, prior, solver)
     return x, {"options": dict(falloff=True, interp=interp, nonneg=nonneg, l1=l1, tv=tv,
                                rtol=rtol, max_steps=int(max_steps)), **_sol_info(sol)}
+
+
+@jax.jit
+def _poisson_run(A, data, dark, prior, solver):
+    # start from a flat volume whose expected total counts match the data
+    ones = jnp.ones(A.grid.shape, data.dtype)
+    s = (jnp.sum(data) - jnp.sum(dark * jnp.ones_like(data))) / jnp.maximum(
+        jnp.sum(A(ones)), 1e-30)
+    sol = solve(solver, PoissonProblem(A, data, dark, prior), ones * jnp.maximum(s, 1e-30))
+    return sol.value, sol
 
 
 @register_method("full-poisson")
@@ -230,15 +242,6 @@ def _full_poisson(meas, grid, *, interp="linear", dark=None, l1=0.0, rtol=1e-4, 
     A = FullOperator(meas.scan, meas.time, grid, interp, pair_chunk)
     solver = MLEM(rtol=_check_positive("rtol", rtol), max_steps=int(max_steps))
 
-    def run(A, data, dark):
-        # start from a flat volume whose expected total counts match the data
-        ones = jnp.ones(grid.shape, data.dtype)
-        s = (jnp.sum(data) - jnp.sum(dark * jnp.ones_like(data))) / jnp.maximum(
-            jnp.sum(A(ones)), 1e-30)
-        prob = PoissonProblem(A, data, dark, prior)
-        sol = solve(solver, prob, ones * jnp.maximum(s, 1e-30))
-        return sol.value, sol
-
-    x, sol = timer("solve", jax.jit(run), A, data, dark)
+    x, sol = timer("solve", _poisson_run, A, data, dark, prior, solver)
     return x, {"options": dict(falloff=True, interp=interp, dark=float(jnp.mean(dark)), l1=l1,
                                rtol=rtol, max_steps=int(max_steps)), **_sol_info(sol)}

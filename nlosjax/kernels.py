@@ -24,6 +24,7 @@ from . import _atomic
 from .geometry import Scan, TimeAxis, VolumeGrid
 from .gram import GramOperator, depth_power, depth_weight, kernel_shape_for, psf
 from .operators import backproject_data, forward
+from .progress import progress
 
 __all__ = ["Kernel", "sampled_kernel", "fitted_kernel", "spatial_invariance", "cache_dir"]
 
@@ -187,7 +188,8 @@ def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: boo
         return hit
     pts = _sample_points(grid, n_samples, fractions)
     stack = jnp.stack([psf(scan, time, grid, p, falloff=falloff, interp=interp, power=q,
-                           kernel_shape=ks, pair_chunk=pair_chunk) for p in pts])
+                           kernel_shape=ks, pair_chunk=pair_chunk)
+                       for p in progress(pts, desc="kernel PSFs")])
     kernel, coef, energy = rank1(stack)
     info = {"energy_fraction": float(energy), "n_psfs": int(len(pts)),
             "coefficients": [float(c) for c in np.asarray(coef)],
@@ -259,7 +261,7 @@ def fitted_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: bool
         backproject_data(scan, time, forward(scan, time, grid, p, falloff=True, interp=interp,
                                              pair_chunk=pair_chunk),
                          grid, falloff=falloff, interp=interp, pair_chunk=pair_chunk)
-        for p in probes])
+        for p in progress(probes, desc="kernel probes AᵀA p")])
     d = depth_weight(grid, power, dtype)
     scale = jnp.sqrt(jnp.sum(targets**2))
     if init is None:
@@ -338,7 +340,7 @@ def spatial_invariance(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff:
     energy = np.zeros(len(depths))
     all_psfs = []
     c = n_lateral // 2
-    for di, z in enumerate(depths):
+    for di, z in enumerate(progress(depths, desc="PSF depths")):
         ps = [[psf(scan, time, grid, (x, y, z), falloff=falloff, interp=interp, kernel_shape=ks,
                    pair_chunk=pair_chunk) for y in ys] for x in xs]
         ref = ps[c][c].ravel()

@@ -1,0 +1,241 @@
+"""Confocal scan lattices and the resampling shared by the grid methods (LCT, f-k, fast BP).
+
+A *confocal lattice* is a confocal scan whose points form a regular ``(n_x, n_y)`` grid on a
+planar wall ``z = z_wall``: point ``(i, j)`` at ``(x0 + i·dx, y0 + j·dy, z_wall)``. The
+Stanford files (points ``linspace(-w, w, N)``) and :meth:`nlosjax.Scan.grid` (pixel centres)
+are both lattices; only the pitch and the origin differ.
+
+Geometry is checked on the host in float64 (numpy); the resampling helpers are JAX.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..geometry import Scan, TimeAxis, VolumeGrid
+from ..measurement import Measurement
+
+__all__ = ["ConfocalLattice", "confocal_lattice", "lattice_grid", "lattice_data",
+           "box_resample", "lateral_resample", "interp_matrix", "grid_axes_np",
+           "resolve_dtype"]
+
+# tolerances, relative to the lattice pitch
+_POS_TOL = 1e-4
+
+
+@dataclasses.dataclass(frozen=True)
+class ConfocalLattice:
+    """A regular confocal scan grid on the plane ``z = z_wall``.
+
+    Attributes
+    ----------
+    shape : (n_x, n_y)
+    origin : (x0, y0)
+        Position (m) of lattice point ``(0, 0)`` (after any flip, so that the pitch is > 0).
+    pitch : (dx, dy)
+        Point spacing (m), > 0.
+    z_wall : float
+        Depth (m) of the wall plane.
+    flip : (bool, bool)
+        Whether the scan's x (y) index runs towards decreasing coordinates; the data are
+        reversed along that axis by :func:`lattice_data`.
+    """
+
+    shape: tuple[int, int]
+    origin: tuple[float, float]
+    pitch: tuple[float, float]
+    z_wall: float
+    flip: tuple[bool, bool] = (False, False)
+
+    def axes(self):
+        """Lattice coordinates along x and y (m), two 1-D float64 arrays."""
+        return tuple(self.origin[a] + self.pitch[a] * np.arange(self.shape[a]) for a in (0, 1))
+
+    @property
+    def extent(self):
+        """``((x_min, x_max), (y_min, y_max))`` of the lattice points (m)."""
+        return tuple((self.origin[a], self.origin[a] + self.pitch[a] * (self.shape[a] - 1))
+                     for a in (0, 1))
+
+
+def _problem(scan: Scan) -> str | None:
+    """Why ``scan`` is not a confocal lattice on a planar wall (None when it is)."""
+    if not isinstance(scan, Scan):
+        return f"expected a nlosjax.Scan, got {type(scan).__name__}"
+    if scan.kind != "confocal":
+        return (f"the scan is {scan.kind!r}, not confocal (convert non-confocal data with "
+                "nlosjax.baselines.nmo_to_confocal first)")
+    gs = scan.grid_shape
+    if gs is None or len(gs) != 2:
+        return ("the scan was not taken on a regular grid (Scan.grid_shape is "
+                f"{gs!r}; a confocal grid scan has grid_shape = (n_x, n_y))")
+    if min(gs) < 2:
+        return f"the scan grid {gs} needs at least 2 points along x and along y"
+    return None
+
+
+def confocal_lattice(scan: Scan, name: str = "measurement.scan") -> ConfocalLattice:
+    """The lattice of a confocal grid scan on a planar wall, or a ValueError naming the problem.
+
+    Parameters
+    ----------
+    scan : Scan
+        Confocal scan with ``grid_shape = (n_x, n_y)`` and x-major points.
+    name : str
+        Name used in error messages.
+    """
+    why = _problem(scan)
+    if why is not None:
+        raise ValueError(f"{name}: {why}")
+    n_x, n_y = scan.grid_shape
+    pts = np.asarray(scan.sensor_points, np.float64).reshape(n_x, n_y, 3)
+    x, y, z = pts[..., 0], pts[..., 1], pts[..., 2]
+    dx = (x[-1, 0] - x[0, 0]) / (n_x - 1)
+    dy = (y[0, -1] - y[0, 0]) / (n_y - 1)
+    if dx == 0 or dy == 0:
+        raise ValueError(f"{name}: the scan points do not form an x-major (n_x, n_y) grid "
+                         "(x must change along the first grid axis, y along the second)")
+    tol = _POS_TOL * min(abs(dx), abs(dy))
+    ex = x[0, 0] + dx * np.arange(n_x)[:, None]
+    ey = y[0, 0] + dy * np.arange(n_y)[None, :]
+    if np.max(np.abs(x - ex)) > tol or np.max(np.abs(y - ey)) > tol:
+        raise ValueError(
+            f"{name}: the scan points are not a regular lattice (largest deviation from a "
+            f"uniform x-major grid: {max(np.max(np.abs(x - ex)), np.max(np.abs(y - ey))):.3g} "
+            f"m, pitch {abs(dx):.4g} x {abs(dy):.4g} m); grid methods need uniform spacing")
+    if np.ptp(z) > tol:
+        raise ValueError(
+            f"{name}: the relay wall is not planar: scan points span z = [{z.min():.4g}, "
+            f"{z.max():.4g}] m; LCT, f-k and the fast backprojection need a planar wall "
+            "z = const (use the voxel-driven nlosjax.backproject for non-planar walls)")
+    fx, fy = bool(dx < 0), bool(dy < 0)
+    x0 = float(x[-1, 0]) if fx else float(x[0, 0])
+    y0 = float(y[0, -1]) if fy else float(y[0, 0])
+    return ConfocalLattice((n_x, n_y), (x0, y0), (abs(float(dx)), abs(float(dy))),
+                           float(np.mean(z)), (fx, fy))
+
+
+def lattice_data(meas: Measurement, lat: ConfocalLattice):
+    """Transients on the lattice, ``(n_x, n_y, n_bins)``, flipped so that both pitches are > 0."""
+    d = meas.grid_data()
+    if lat.flip[0]:
+        d = d[::-1]
+    if lat.flip[1]:
+        d = d[:, ::-1]
+    return d
+
+
+def lattice_grid(scan: Scan, time: TimeAxis, *, z_range=None, voxel_size=None,
+                 max_nz: int = 512) -> VolumeGrid:
+    """The voxel grid whose lateral voxel centres are the scan points (LCT's native lattice).
+
+    Parameters
+    ----------
+    scan : Scan
+        Confocal grid scan on a planar wall.
+    time : TimeAxis
+        Time axis (m of path); sets the default depth range ``(w/2, t_end/2)`` beyond the wall.
+    z_range : (z_min, z_max), optional
+        Depth range (m, world z) of the grid.
+    voxel_size : float, optional
+        Depth voxel (m); half a bin (``w/2``) by default.
+    max_nz : int
+        Upper bound on the number of depth voxels.
+    """
+    lat = confocal_lattice(scan, "scan")
+    w = float(time.bin_width)
+    if z_range is None:
+        z_range = (lat.z_wall + w / 2, lat.z_wall + max(float(time.t_end) / 2, w))
+    z0, z1 = (float(v) for v in z_range)
+    h = w / 2 if voxel_size is None else float(voxel_size)
+    if not (h > 0 and z1 > z0):
+        raise ValueError(f"z_range, voxel_size: expected z_max > z_min and a positive voxel, got "
+                         f"{z_range}, {voxel_size}")
+    nz = int(min(max(1, round((z1 - z0) / h)), max_nz))
+    (xa, xb), (ya, yb) = lat.extent
+    dx, dy = lat.pitch
+    return VolumeGrid([xa - dx / 2, ya - dy / 2, z0], [xb + dx / 2, yb + dy / 2, z1],
+                      (lat.shape[0], lat.shape[1], nz))
+
+
+def resolve_dtype(data, dtype, default=jnp.float32):
+    """The real computation dtype: ``dtype`` if given, else ``default``."""
+    dt = jnp.dtype(default if dtype is None else dtype)
+    if not jnp.issubdtype(dt, jnp.floating):
+        raise ValueError(f"dtype: expected a floating dtype, got {dt}")
+    if dt == jnp.float64 and not jax.config.jax_enable_x64:
+        raise ValueError("dtype: float64 needs jax.config.update('jax_enable_x64', True)")
+    return dt
+
+
+# ---------------------------------------------------------------------------------------------
+# resampling (JAX)
+# ---------------------------------------------------------------------------------------------
+def box_resample(values, src_edges, dst_edges):
+    """Integral-preserving resampling of a piecewise-constant density along the last axis.
+
+    ``values[..., k]`` is the *mass* of source bin ``[src_edges[k], src_edges[k+1])``; the
+    result holds the mass of every destination bin ``[dst_edges[j], dst_edges[j+1])``
+    (mass outside the source range is zero). The cumulative mass is interpolated linearly
+    (``jnp.interp``), which is exact for a density constant within each source bin.
+
+    Parameters
+    ----------
+    values : (..., n_src) array
+    src_edges : (n_src + 1,) increasing array
+    dst_edges : (n_dst + 1,) increasing array
+
+    Returns
+    -------
+    (..., n_dst) array
+    """
+    zero = jnp.zeros(values.shape[:-1] + (1,), values.dtype)
+    cum = jnp.concatenate([zero, jnp.cumsum(values, axis=-1)], axis=-1)
+    flat = cum.reshape(-1, cum.shape[-1])
+    at = jax.vmap(lambda c: jnp.interp(dst_edges, src_edges, c))(flat)
+    out = jnp.diff(at, axis=-1)
+    return out.reshape(values.shape[:-1] + (dst_edges.shape[0] - 1,))
+
+
+def grid_axes_np(grid: VolumeGrid):
+    """Voxel-centre coordinates of ``grid`` along x, y, z as float64 numpy arrays (m)."""
+    lo, hi = np.asarray(grid.lo, np.float64), np.asarray(grid.hi, np.float64)
+    return tuple(lo[a] + (np.arange(n) + 0.5) * (hi[a] - lo[a]) / n
+                 for a, n in enumerate(grid.shape))
+
+
+def interp_matrix(pos, n):
+    """``(len(pos), n)`` weights of linear interpolation at fractional indices ``pos``.
+
+    Row ``a`` holds the ``np.interp`` weights of index position ``pos[a]`` (clamped to
+    ``[0, n-1]``) on the samples ``0 .. n-1``.
+    """
+    eye = np.eye(n)
+    return np.stack([np.interp(np.asarray(pos, np.float64), np.arange(n), eye[k])
+                     for k in range(n)], axis=1)
+
+
+def lateral_resample(vol, lat: ConfocalLattice, grid: VolumeGrid):
+    """Bilinear resampling of a lattice volume ``(n_x, n_y, n_z)`` onto the grid's columns.
+
+    Columns farther than half a pitch outside the lattice are zero; columns within half a pitch
+    of its edge take the edge value. A grid whose columns are the lattice points gets the
+    volume back unchanged.
+    """
+    gx, gy, _ = grid_axes_np(grid)
+    ix = (gx - lat.origin[0]) / lat.pitch[0]
+    iy = (gy - lat.origin[1]) / lat.pitch[1]
+    n_x, n_y = lat.shape
+    if (len(ix) == n_x and len(iy) == n_y and np.allclose(ix, np.arange(n_x), atol=1e-6)
+            and np.allclose(iy, np.arange(n_y), atol=1e-6)):
+        return vol
+    okx = (ix >= -0.5) & (ix <= n_x - 0.5)
+    oky = (iy >= -0.5) & (iy <= n_y - 0.5)
+    wx = interp_matrix(ix, n_x) * okx[:, None]
+    wy = interp_matrix(iy, n_y) * oky[:, None]
+    dt = vol.dtype
+    return jnp.einsum("ai,bj,ijk->abk", jnp.asarray(wx, dt), jnp.asarray(wy, dt), vol)

@@ -1,0 +1,560 @@
+"""Fast backprojection of confocal scans on a planar wall: a convolution in ``(x, y, (ct/2)²)``.
+
+On a planar wall ``z = z_w`` a confocal pair at wall point ``p`` sees voxel ``x`` at half path
+``r = |x − p|`` with ``r² = |Δ|² + u``: ``Δ`` the lateral offset, ``u = (z − z_w)²``. The
+backprojection of transients ``i`` (core operator, any ``falloff``/``interp``/``cosines``) is
+
+    b(x_v) = Σ_p w(q) G_p(q),   q = u_v + |Δ_pv|²,   G_p(q) = Σ_k h_k(2√q) · i[p, k],
+
+with ``h_k`` the core's time kernel (``"linear"``: triangle between bin centres; ``"nearest"``:
+the bin holding the path), and ``w(q) = 1`` for the alternative backprojection (``falloff=False``,
+paper Eq. 7), ``1/q²`` with the falloff ``1/|x − p|⁴``, times ``u/q`` with the Lambertian wall
+cosines. Once every transient is resampled onto a uniform ladder in ``q = (ct/2)²``, ``b`` is a
+convolution in ``(x, y)`` and a correlation in ``q`` with the light-cone kernel
+``δ(q' − q − |Δ|²)`` (the transpose of the LCT's forward model).
+
+How it is computed here:
+
+1. ``G_p`` is evaluated *exactly* (the core's kernel, ``jnp.interp``) at ``L`` ladder nodes
+   ``q_n = q_s + n·Δq`` (tapered to zero a few nodes outside the range in use, so that its
+   periodic extension is continuous) and transformed along ``q`` (``rfft``);
+2. in that Fourier domain the shift by ``|Δ|² = Δx² + Δy²`` is the phase
+   ``exp(2πi k (Δx² + Δy²)/(LΔq))``, which *factors* into an x chirp and a y chirp: the lateral
+   convolution is separable, applied either as two batched matrix products (``lateral="matmul"``,
+   any tensor-product scan grid and any voxel columns) or as 1-D FFT convolutions on a common
+   lattice (``lateral="fft"``, ``O(n³ log n)``; a voxel lattice finer than the scan lattice by an
+   integer factor is handled by zero-filling the scan lattice, a coarser one by keeping every
+   ``L``-th column, any offset by shifting the lag values);
+3. the result is evaluated at the voxel depths ``u_v`` from the same Fourier series (one more
+   matrix product), so no interpolation in ``q`` is done besides the trigonometric one.
+
+Cost: ``O(L·m²·log L)`` for the transforms plus ``O(F·n·m·(n + m))`` for the dense lateral
+products (``m`` scan points and ``n`` voxel columns per axis, ``F = L/2 + 1``) or
+``O(F·n²·log n)`` with ``lateral="fft"``; ``L ≈ (u_max − u_min + max |Δ|²)/Δq`` is about the
+number of time bins times ``oversample`` times ``r_max/r_ref``. On 2 CPU cores the dense products
+win up to ~160 columns per axis (``lateral="auto"``).
+
+The only approximation is the trigonometric interpolation of each ``G_p`` between ladder nodes;
+the ladder step is ``Δq = r_ref·w/oversample``: ``oversample`` nodes per time bin at depth
+``r_ref`` (the shallowest voxel, but at least a tenth of the largest half path), and more
+nodes per bin deeper down.
+
+**Measured** (``python benchmarks/bench_baselines.py --cases fastbp``; Intel Xeon (KVM, AVX-512)
+2 cores shared with other jobs, jax 0.10.2 CPU, float32): confocal 64×64 on a 0.5 m wall,
+512 bins of 5 mm, into 64³ voxels on z ∈ [0.2, 0.8] m, against the exact voxel-driven
+``nlosjax.backproject(meas, grid, falloff=False, interp=...)`` (2.1–3.9 s on this machine).
+Relative L2 error of the volume, and speed-up with the plan reused (best of 3 calls):
+
+=========  ==========  ============  ============  ============  ==================
+interp     oversample  U(0,1) noise  N(0,1) noise  scene (SPAD)  speed-up
+=========  ==========  ============  ============  ============  ==================
+linear     0.5         1.7e-3        2.4e-1        1.4e-3        29–66×
+linear     1 (default) 4.8e-4        6.5e-2        4.4e-4        17–22×
+linear     2           1.9e-4        2.6e-2        1.8e-4        6.5–10×
+linear     4           6.5e-5        8.8e-3        5.9e-5        3.9–5.6×
+nearest    1 (default) 3.5e-3        3.9e-1        6.2e-3        12–16×
+nearest    4           1.8e-3        2.0e-1        2.3e-3        1.7–2.5×
+=========  ==========  ============  ============  ============  ==================
+
+The scene is block letters and a plane rendered with the Lambertian cosines, SPAD noise
+(2·10⁶ photons, 6 mm jitter, background). Its transients are smooth on the scale of the jitter,
+so the default ``oversample=1`` meets the 1 % target with a margin of 20×; zero-mean white noise
+(a kink of the piecewise-linear ``G`` in every bin) is the worst case and needs
+``oversample=4``; ``interp="nearest"`` (a piecewise-constant ``G``, a jump in every bin)
+converges only like the square root of the ladder step. The first call also builds the plan and
+compiles: 0.4–3 s, i.e. 1–6× faster than the exact operator once, then 17–22× per call (plans
+are cached, :func:`clear_plan_cache`). Memory: the chirp matrices, ``3·F·n·m`` reals per axis
+(``F = L/2 + 1`` frequencies; 50 MB here), and the ``(F, n_x, n_y)`` spectra.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..geometry import Scan, TimeAxis, VolumeGrid
+from ..measurement import Measurement
+from ._kernels import fast_len, lag_values
+from ._lattice import confocal_lattice, grid_axes_np
+
+__all__ = ["fast_confocal_backproject", "fast_backprojection_applies", "FastBackprojector",
+           "fast_backprojector", "clear_plan_cache", "tensor_axes", "DEFAULT_OVERSAMPLE"]
+
+DEFAULT_OVERSAMPLE = 1.0
+LATERAL = ("auto", "matmul", "fft")
+MATMUL_MAX = 160  # lateral="auto": dense products up to this many columns per axis
+_TAPER = 12  # ladder nodes of the cos² taper at each end
+_R_FLOOR = 0.1  # r_ref >= this fraction of the largest half path in use
+_RATIO_TOL = 1e-3
+_POS_TOL = 1e-4
+_CACHE_MAX = 2
+_PLANS: collections.OrderedDict = collections.OrderedDict()
+
+
+# ---------------------------------------------------------------------------------------------
+# applicability
+# ---------------------------------------------------------------------------------------------
+def tensor_axes(scan: Scan, name: str = "scan"):
+    """``(xs, ys, z_wall)`` of a confocal grid scan whose points are ``(xs[i], ys[j], z_wall)``.
+
+    The axes need not be uniform (a tensor-product grid is enough for ``lateral="matmul"``).
+
+    Raises
+    ------
+    ValueError
+        Naming the problem: not confocal, no grid shape, not a tensor-product grid, or a
+        non-planar wall.
+    """
+    if not isinstance(scan, Scan):
+        raise ValueError(f"{name}: expected a nlosjax.Scan, got {type(scan).__name__}")
+    if scan.kind != "confocal":
+        raise ValueError(f"{name}: the fast backprojection needs a confocal scan, got "
+                         f"{scan.kind!r} (use nlosjax.backproject for non-confocal scans)")
+    gs = scan.grid_shape
+    if gs is None or len(gs) != 2:
+        raise ValueError(f"{name}: the scan was not taken on a regular grid (grid_shape is "
+                         f"{gs!r}; expected (n_x, n_y))")
+    pts = np.asarray(scan.sensor_points, np.float64).reshape(gs[0], gs[1], 3)
+    xs, ys = pts[:, 0, 0], pts[0, :, 1]
+    scale = max(float(np.ptp(xs)), float(np.ptp(ys)), 1e-3)
+    tol = _POS_TOL * scale / max(gs)
+    if (np.max(np.abs(pts[..., 0] - xs[:, None])) > tol
+            or np.max(np.abs(pts[..., 1] - ys[None, :])) > tol):
+        raise ValueError(f"{name}: the scan points are not a grid (x must depend on the first "
+                         "grid index only and y on the second)")
+    z = pts[..., 2]
+    if np.ptp(z) > tol:
+        raise ValueError(f"{name}: the relay wall is not planar: scan points span z = "
+                         f"[{z.min():.4g}, {z.max():.4g}] m (the fast backprojection needs a "
+                         "planar wall z = const; use nlosjax.backproject)")
+    return xs, ys, float(np.mean(z))
+
+
+def _uniform_ratio(scan_pitch, voxel_pitch, n):
+    """``(L_scan, L_vox)`` in units of the finer pitch, or None if not integer multiples."""
+    fine = min(scan_pitch, voxel_pitch)
+    r = max(scan_pitch, voxel_pitch) / fine
+    k = max(1, round(r))
+    if abs(r - k) * n > _RATIO_TOL * k:
+        return None
+    return (k, 1) if scan_pitch >= voxel_pitch else (1, k)
+
+
+def _check_grid(grid, z_wall):
+    if not isinstance(grid, VolumeGrid):
+        raise ValueError(f"grid: expected a nlosjax.VolumeGrid, got {type(grid).__name__}")
+    gz = grid_axes_np(grid)[2]
+    if gz[0] <= z_wall:
+        raise ValueError(f"grid: the first voxel centres (z = {gz[0]:.4g} m) are not in front "
+                         f"of the wall (z = {z_wall:.4g} m)")
+
+
+def _fft_lattice(scan, grid):
+    """Per axis ``(pitch_fine, L_scan, L_vox, offset, flip)`` for ``lateral="fft"``, or a reason."""
+    try:
+        lat = confocal_lattice(scan, "scan")
+    except ValueError as exc:
+        return str(exc)
+    out = []
+    for a, g in enumerate(grid_axes_np(grid)[:2]):
+        vp = float(g[1] - g[0]) if len(g) > 1 else lat.pitch[a]
+        r = _uniform_ratio(lat.pitch[a], vp, max(len(g), lat.shape[a]))
+        if r is None:
+            return (f"grid: the voxel pitch along {'xy'[a]} ({vp:.4g} m) and the scan pitch "
+                    f"({lat.pitch[a]:.4g} m) are not integer multiples of one another "
+                    "(lateral='fft' needs a common lattice; lateral='matmul' does not)")
+        ls, lv = r
+        h = lat.pitch[a] / ls
+        out.append((h, ls, lv, float(g[0] - lat.origin[a])))
+    return out, lat
+
+
+def fast_backprojection_applies(scan: Scan, grid: VolumeGrid, *, cosines: bool = False) -> bool:
+    """Whether :func:`fast_confocal_backproject` can compute this backprojection.
+
+    True when the scan is confocal, taken on a grid (``grid_shape``; points
+    ``(xs[i], ys[j], z_w)``), the wall is planar (``z = const``) and the voxel grid lies in
+    front of it. Any lateral voxel lattice is fine (finer, coarser or offset from the scan).
+    With ``cosines=True`` the wall normals must also be (0, 0, 1).
+    """
+    try:
+        _, _, z_w = tensor_axes(scan)
+        _check_grid(grid, z_w)
+    except ValueError:
+        return False
+    return not (cosines and not _normals_are_z(scan))
+
+
+def _normals_are_z(scan: Scan) -> bool:
+    n = np.asarray(scan.sensor_normals, np.float64)
+    return bool(np.allclose(n, [0.0, 0.0, 1.0], atol=1e-6))
+
+
+# ---------------------------------------------------------------------------------------------
+# the plan
+# ---------------------------------------------------------------------------------------------
+class FastBackprojector(eqx.Module):
+    """A prepared fast backprojection for one (scan, time axis, grid, options).
+
+    Call it with the transients ``(n_pairs, n_bins)`` (pair order of the scan) to get the
+    ``(n_x, n_y, n_z)`` volume. Build with :func:`fast_backprojector`.
+
+    Attributes
+    ----------
+    q_ladder : (L,) array
+        Ladder nodes ``q_n`` (m²), ``q = (path/2)²``.
+    q_weight : (L,) array
+        Taper × falloff/cosine weight on ``q``.
+    lat_x, lat_y : tuple of arrays
+        Lateral operators: ``(Re, Im, Re + Im)`` of the chirp matrices ``(F, n_vox, n_scan)``
+        (``matmul``) or the chirps' transforms ``(F, P)`` (``fft``).
+    depth : tuple of arrays
+        ``(Re, Im)`` of the ``(n_z, F)`` evaluation of the Fourier series at the voxel depths.
+    u_weight : (n_z,) array or None
+        Output weight (``u`` with cosines).
+    """
+
+    q_ladder: jax.Array
+    q_weight: jax.Array
+    bin_centres: jax.Array
+    lat_x: tuple
+    lat_y: tuple
+    depth: tuple
+    u_weight: jax.Array | None
+    t0: float = eqx.field(static=True)
+    bin_width: float = eqx.field(static=True)
+    n_bins: int = eqx.field(static=True)
+    interp: str = eqx.field(static=True)
+    lateral: str = eqx.field(static=True)
+    scan_shape: tuple[int, int] = eqx.field(static=True)
+    vox_shape: tuple[int, int, int] = eqx.field(static=True)
+    steps: tuple[tuple[int, int], tuple[int, int]] = eqx.field(static=True)
+    flip: tuple[bool, bool] = eqx.field(static=True)
+    info: tuple[tuple[str, float | str], ...] = eqx.field(static=True)
+
+    def __call__(self, data):
+        n = self.scan_shape[0] * self.scan_shape[1]
+        if data.shape != (n, self.n_bins):
+            raise ValueError(f"data: expected shape (n_pairs, n_bins) = {(n, self.n_bins)}, got "
+                             f"{tuple(data.shape)}")
+        return _apply(self, data.astype(self.q_ladder.dtype))
+
+    @property
+    def stats(self) -> dict:
+        """Sizes of the computation: ladder step and length, lateral route, memory."""
+        return dict(self.info)
+
+
+def _ladder_values(plan: FastBackprojector, data):
+    """``G_p(q_n)``: every transient at path ``2√q_n`` with the core's time kernel."""
+    path = 2.0 * jnp.sqrt(jnp.maximum(plan.q_ladder, 0.0))
+    if plan.interp == "linear":
+        pad = jnp.pad(data, ((0, 0), (1, 1)))
+        return jax.vmap(lambda d: jnp.interp(path, plan.bin_centres, d, left=0.0,
+                                             right=0.0))(pad)
+    k = jnp.floor((path - plan.t0) / plan.bin_width).astype(jnp.int32)
+    ok = (k >= 0) & (k < plan.n_bins) & (plan.q_ladder >= 0)
+    return jnp.where(ok[None, :], jnp.take(data, jnp.clip(k, 0, plan.n_bins - 1), axis=-1), 0.0)
+
+
+def _cmatmul(ar, ai, c):
+    """``(a_r + i a_i) @ (c_r + i c_i)`` with three real products; ``c = (c_r, c_i, c_r + c_i)``."""
+    cr, ci, cs = c
+    p1 = ar @ cr
+    p2 = ai @ ci
+    p3 = (ar + ai) @ cs
+    return p1 - p2, p3 - p1 - p2
+
+
+def _lateral_matmul(gr, gi, plan):
+    # y: T[k] = G[k] @ Cy[k]^T (lat_y is stored transposed), x: B[k] = Cx[k] @ T[k]
+    tr, ti = _cmatmul(gr, gi, plan.lat_y)
+    cxr, cxi, cxs = plan.lat_x
+    p1 = cxr @ tr
+    p2 = cxi @ ti
+    p3 = cxs @ (tr + ti)
+    return p1 - p2, p3 - p1 - p2
+
+
+def _fft_axis(x, chirp_hat, axis, n_in, step_in, n_out, step_out):
+    """Convolution along ``axis`` (1 or 2) on the common lattice via a 1-D FFT."""
+    P = chirp_hat.shape[1]
+    shape = list(x.shape)
+    shape[axis] = P
+    buf = jnp.zeros(shape, x.dtype)
+    idx = [slice(None)] * 3
+    idx[axis] = slice(0, (n_in - 1) * step_in + 1, step_in)
+    buf = buf.at[tuple(idx)].set(x)
+    kh = chirp_hat[:, :, None] if axis == 1 else chirp_hat[:, None, :]
+    y = jnp.fft.ifft(jnp.fft.fft(buf, axis=axis) * kh, axis=axis)
+    idx[axis] = slice(0, (n_out - 1) * step_out + 1, step_out)
+    return y[tuple(idx)]
+
+
+def _lateral_fft(gr, gi, plan):
+    (lsx, lvx), (lsy, lvy) = plan.steps
+    n_sx, n_sy = plan.scan_shape
+    n_vx, n_vy, _ = plan.vox_shape
+    g = jax.lax.complex(gr, gi)
+    g = _fft_axis(g, jax.lax.complex(*plan.lat_y), 2, n_sy, lsy, n_vy, lvy)
+    g = _fft_axis(g, jax.lax.complex(*plan.lat_x), 1, n_sx, lsx, n_vx, lvx)
+    return jnp.real(g), jnp.imag(g)
+
+
+@jax.jit
+def _apply(plan: FastBackprojector, data):
+    n_sx, n_sy = plan.scan_shape
+    n_vx, n_vy, n_vz = plan.vox_shape
+    g = _ladder_values(plan, data) * plan.q_weight[None, :]  # (n_pairs, L)
+    gh = jnp.fft.rfft(g, axis=-1)  # (n_pairs, F)
+    F = gh.shape[-1]
+    gh = gh.T.reshape(F, n_sx, n_sy)
+    if plan.flip[0]:
+        gh = gh[:, ::-1]
+    if plan.flip[1]:
+        gh = gh[:, :, ::-1]
+    gr, gi = jnp.real(gh), jnp.imag(gh)
+    if plan.lateral == "matmul":
+        br, bi = _lateral_matmul(gr, gi, plan)
+    else:
+        br, bi = _lateral_fft(gr, gi, plan)
+    er, ei = plan.depth
+    out = er @ br.reshape(F, -1) - ei @ bi.reshape(F, -1)  # (n_z, n_vx * n_vy)
+    out = out.reshape(n_vz, n_vx, n_vy).transpose(1, 2, 0)
+    if plan.u_weight is not None:
+        out = out * plan.u_weight[None, None, :]
+    return out
+
+
+def fast_backprojector(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: bool = False,
+                       interp: str = "linear", cosines: bool = False,
+                       oversample: float = DEFAULT_OVERSAMPLE, lateral: str = "auto",
+                       dtype=None, cache: bool = True) -> FastBackprojector:
+    """Prepare the fast backprojection of a confocal planar grid scan onto ``grid``.
+
+    Parameters
+    ----------
+    scan : Scan
+        Confocal scan with ``grid_shape`` on a planar wall.
+    time : TimeAxis
+        Time axis (m of path).
+    grid : VolumeGrid
+        Voxel grid in front of the wall.
+    falloff, interp, cosines
+        As in :func:`nlosjax.backproject`.
+    oversample : float
+        Ladder nodes per time bin at the reference depth (see the module docstring); the error
+        falls and the cost grows with it.
+    lateral : {"auto", "matmul", "fft"}
+        How the separable lateral convolution is applied: dense products (any grids) or 1-D FFTs
+        on a common lattice (the voxel and scan pitches integer multiples of one another).
+        ``"auto"``: ``"matmul"`` up to ``MATMUL_MAX`` columns per axis, else ``"fft"`` when the
+        lattices allow it.
+    dtype : optional
+        float32 (default) or float64.
+    cache : bool
+        Keep the last plans for reuse by later calls with the same geometry
+        (:func:`clear_plan_cache`).
+
+    Raises
+    ------
+    ValueError
+        When the fast path does not apply (the message names the reason).
+    """
+    xs, ys, z_w = tensor_axes(scan)
+    _check_grid(grid, z_w)
+    if interp not in ("linear", "nearest"):
+        raise ValueError(f"interp: expected 'linear' or 'nearest', got {interp!r}")
+    for name, v in (("falloff", falloff), ("cosines", cosines), ("cache", cache)):
+        if not isinstance(v, bool | np.bool_):
+            raise ValueError(f"{name}: expected True or False, got {v!r}")
+    if cosines and not _normals_are_z(scan):
+        raise ValueError("scan.sensor_normals: the fast backprojection with cosines=True needs "
+                         "wall normals (0, 0, 1)")
+    oversample = float(oversample)
+    if not (math.isfinite(oversample) and oversample > 0):
+        raise ValueError(f"oversample: expected a positive number, got {oversample}")
+    if lateral not in LATERAL:
+        raise ValueError(f"lateral: expected one of {LATERAL}, got {lateral!r}")
+    dt = jnp.dtype(jnp.float32 if dtype is None else dtype)
+    if not jnp.issubdtype(dt, jnp.floating):
+        raise ValueError(f"dtype: expected a floating dtype, got {dt}")
+    if dt == jnp.float64 and not jax.config.jax_enable_x64:
+        raise ValueError("dtype: float64 needs jax.config.update('jax_enable_x64', True)")
+    if lateral == "auto":
+        big = max(len(xs), len(ys), grid.shape[0], grid.shape[1]) > MATMUL_MAX
+        lateral = "fft" if big and not isinstance(_fft_lattice(scan, grid), str) else "matmul"
+    fl = None
+    if lateral == "fft":
+        fl = _fft_lattice(scan, grid)
+        if isinstance(fl, str):
+            raise ValueError(fl)
+    t0, w, n_t = float(time.t0), float(time.bin_width), int(time.n_bins)
+    lo, hi = np.asarray(grid.lo, np.float64), np.asarray(grid.hi, np.float64)
+    key = (xs.tobytes(), ys.tobytes(), z_w, t0, w, n_t, tuple(lo), tuple(hi), grid.shape,
+           bool(falloff), interp, bool(cosines), oversample, lateral, str(dt))
+    if cache and key in _PLANS:
+        _PLANS.move_to_end(key)
+        return _PLANS[key]
+    plan = _build(xs, ys, z_w, t0, w, n_t, grid, bool(falloff), interp, bool(cosines),
+                  oversample, lateral, fl, dt)
+    if cache:
+        _PLANS[key] = plan
+        while len(_PLANS) > _CACHE_MAX:
+            _PLANS.popitem(last=False)
+    return plan
+
+
+def clear_plan_cache() -> None:
+    """Forget the cached fast-backprojection plans."""
+    _PLANS.clear()
+
+
+def _reach(t0, w, n_t, interp):
+    """``q`` beyond which every transient is zero (the last path with weight, halved, squared)."""
+    reach = t0 + (n_t + (0.5 if interp == "linear" else 0.0)) * w
+    return (max(reach, 0.0) / 2) ** 2
+
+
+def _ladder(u, r_min, q_hi, oversample, w):
+    """Ladder start, step, length, nodes and taper covering ``[u[0], q_hi]``."""
+    q0 = float(u[0])
+    r_ref = max(r_min, _R_FLOOR * math.sqrt(q_hi))
+    dq = r_ref * w / oversample
+    n_core = int(math.ceil((q_hi - q0) / dq)) + 1
+    L = fast_len(n_core + 2 * _TAPER)
+    qs = q0 - _TAPER * dq
+    taper = np.zeros(L)
+    ramp = np.sin(0.5 * np.pi * (np.arange(_TAPER) + 0.5) / _TAPER) ** 2
+    taper[:_TAPER] = ramp
+    taper[_TAPER:_TAPER + n_core] = 1.0
+    end = min(L, _TAPER + n_core + _TAPER)
+    taper[_TAPER + n_core:end] = ramp[::-1][:end - _TAPER - n_core]
+    return qs, dq, L, qs + dq * np.arange(L), taper
+
+
+def _build(xs, ys, z_w, t0, w, n_t, grid, falloff, interp, cosines, oversample, lateral, fl,
+           dt):
+    gx, gy, gz = grid_axes_np(grid)
+    u = (gz - z_w) ** 2
+    q_data = _reach(t0, w, n_t, interp)
+    # a lateral lag with dx^2 >= q_data - u_min only reads q >= q_data, where G = 0: dropping
+    # it changes nothing and bounds the lag range (so no wrap-around in the periodic ladder)
+    reach2 = q_data - float(u[0])
+    dx2 = (gx[:, None] - xs[None, :]) ** 2
+    dy2 = (gy[:, None] - ys[None, :]) ** 2
+    keep_x, keep_y = dx2 < reach2, dy2 < reach2
+    s_max = (float(dx2[keep_x].max()) if keep_x.any() else 0.0) + \
+        (float(dy2[keep_y].max()) if keep_y.any() else 0.0)
+    q_hi = float(u[-1]) + s_max
+    qs, dq, L, q, taper = _ladder(u, float(gz[0] - z_w), q_hi, oversample, w)
+    weight = taper.copy()
+    qc = np.clip(q, u[0], None)  # the weights below the first voxel are never read
+    if falloff:
+        weight /= qc**2
+    if cosines:
+        weight /= qc
+    T = L * dq
+    F = L // 2 + 1
+    k = np.arange(F)
+    alpha = np.where(k == 0, 1.0, 2.0)
+    if L % 2 == 0:
+        alpha[-1] = 1.0
+    alpha /= L
+
+    def chirp(d2):  # (F, ...) exp(2πi k d2 / T), phases reduced in float64
+        ph = np.mod(np.multiply.outer(k, d2 / T), 1.0)
+        return np.exp(2j * np.pi * ph)
+
+    steps = ((1, 1), (1, 1))
+    flip = (False, False)
+    if lateral == "matmul":
+        cx = chirp(dx2) * keep_x[None]
+        cy = np.swapaxes(chirp(dy2) * keep_y[None], 1, 2)  # (F, n_sy, n_vy)
+        lat_x = tuple(jnp.asarray(a, dt) for a in (cx.real, cx.imag, cx.real + cx.imag))
+        lat_y = tuple(jnp.asarray(a, dt) for a in (cy.real, cy.imag, cy.real + cy.imag))
+        mem = (cx.size + cy.size) * 3 * dt.itemsize
+    else:
+        axes, lat = fl
+        flip = lat.flip
+        hats = []
+        for a, (h, ls, lv, off) in enumerate(axes):
+            n_vox_pos = (grid.shape[a] - 1) * lv + 1
+            P = fast_len(n_vox_pos + (lat.shape[a] - 1) * ls)
+            lag2 = lag_values(P, n_vox_pos, h, off) ** 2
+            hats.append(np.fft.fft(chirp(lag2) * (lag2 < reach2)[None], axis=1))
+        lat_x = tuple(jnp.asarray(a, dt) for a in (hats[0].real, hats[0].imag))
+        lat_y = tuple(jnp.asarray(a, dt) for a in (hats[1].real, hats[1].imag))
+        steps = ((axes[0][1], axes[0][2]), (axes[1][1], axes[1][2]))
+        mem = (hats[0].size + hats[1].size) * 2 * dt.itemsize
+    e = alpha[None, :] * np.exp(2j * np.pi * np.mod(np.multiply.outer((u - qs) / T, k), 1.0))
+    centres = t0 + w * (np.arange(-1, n_t + 1) + 0.5)
+    info = (("lateral", lateral), ("dq_m2", dq), ("ladder_start_m2", qs), ("ladder_nodes", L),
+            ("frequencies", F), ("lateral_operator_mb", mem / 2**20),
+            ("oversample", oversample))
+    return FastBackprojector(
+        q_ladder=jnp.asarray(q, dt), q_weight=jnp.asarray(weight, dt),
+        bin_centres=jnp.asarray(centres, dt), lat_x=lat_x, lat_y=lat_y,
+        depth=(jnp.asarray(e.real, dt), jnp.asarray(e.imag, dt)),
+        u_weight=jnp.asarray(u, dt) if cosines else None, t0=t0, bin_width=w, n_bins=n_t,
+        interp=interp, lateral=lateral, scan_shape=(len(xs), len(ys)), vox_shape=grid.shape,
+        steps=steps, flip=flip, info=info)
+
+
+def fast_confocal_backproject(measurement: Measurement, grid: VolumeGrid, *,
+                              falloff: bool = False, interp: str = "linear",
+                              cosines: bool = False, oversample: float = DEFAULT_OVERSAMPLE,
+                              lateral: str = "auto", dtype=None, cache: bool = True):
+    """Backprojection ``Aᵀi`` of a confocal planar grid scan by a convolution in ``(x, y, z²)``.
+
+    Computes what ``nlosjax.backproject(measurement, grid, falloff=..., interp=...,
+    cosines=...)`` computes, to within the resampling error of the ``q = (ct/2)²`` ladder
+    (module docstring: measured error and speed-up).
+
+    Parameters
+    ----------
+    measurement : Measurement
+        Confocal scan on a grid (``scan.grid_shape``) of a planar wall.
+    grid : VolumeGrid
+        Voxel grid in front of the wall (any lateral lattice).
+    falloff : bool
+        ``False`` (default): the alternative backprojection ``(A > 0)ᵀ i``; ``True``: with the
+        ``1/|x − p|⁴`` falloff.
+    interp : {"linear", "nearest"}
+        The core's time kernel.
+    cosines : bool
+        Include the Lambertian wall cosines (wall normals (0, 0, 1)).
+    oversample : float
+        Ladder nodes per time bin at the reference depth.
+    lateral : {"auto", "matmul", "fft"}
+        See :func:`fast_backprojector`.
+    dtype : optional
+        Computation dtype; the data's floating dtype by default (float32 or float64).
+    cache : bool
+        Reuse the prepared plan of an earlier call with the same geometry.
+
+    Returns
+    -------
+    (n_x, n_y, n_z) array
+
+    Raises
+    ------
+    ValueError
+        If the scan is not confocal, not on a grid, the wall is not planar, or the grid is not
+        in front of the wall (the message names which).
+    """
+    if not isinstance(measurement, Measurement):
+        raise ValueError(f"measurement: expected a nlosjax.Measurement, got "
+                         f"{type(measurement).__name__}")
+    data = measurement.data
+    if dtype is None:
+        dtype = data.dtype if jnp.issubdtype(data.dtype, jnp.floating) else jnp.float32
+    plan = fast_backprojector(measurement.scan, measurement.time, grid, falloff=falloff,
+                              interp=interp, cosines=cosines, oversample=oversample,
+                              lateral=lateral, dtype=dtype, cache=cache)
+    return plan(data)

@@ -1,0 +1,161 @@
+"""f-k migration (Lindell, O'Toole & Wetzstein, SIGGRAPH 2019).
+
+The confocal transient is treated as a wave field ``ψ(x, y, z = 0, t)`` recorded at the wall
+by the exploding-reflector model with wave speed ``c/2``; in half-path units ``s = ct/2`` the
+speed is 1 and the wave equation's dispersion relation is ``f_s² = f_x² + f_y² + f_z²``. The
+reconstruction (``cnlos_reconstruction.m``, alg = 2, github.com/computational-imaging/nlos-fk):
+
+0. amplitude ``ψ = √(i · t²)`` (``falloff=True``; ``√i`` with ``falloff=False``), zero-padded
+   to ``2N × 2N × 2M``;
+1. 3D FFT;
+2. Stolt interpolation: for every output frequency ``(f_x, f_y, f_z)`` with ``f_z > 0`` the
+   field is read at ``f_s = √(f_x² + f_y² + f_z²)`` (linear interpolation along ``f_s``, zero
+   outside) and scaled by ``f_z / f_s``;
+3. inverse 3D FFT; the volume is ``|φ|²`` over the first octant.
+
+Here the frequencies are physical (cycles/m from the scan pitch and the half-path step
+``w/2``; the reference approximates the pitch as ``2·width/N``), the time origin of the samples
+(bin centres, any ``t0``) is applied as an exact phase ``exp(−2πi f_s φ)`` rather than by
+shifting whole bins, the spectrum along time is one-sided (``rfftn``; the Stolt map only reads
+``f_s >= 0``), and the volume (lateral voxels at the scan points, depth samples every ``w/2``)
+is resampled onto the requested :class:`~nlosjax.VolumeGrid` (bilinear laterally, voxel
+averages in depth).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..geometry import VolumeGrid
+from ..measurement import Measurement
+from ..reconstruction import register_method
+from ._lattice import (
+    box_resample,
+    lateral_resample,
+    lattice_data,
+    lattice_grid,
+    resolve_dtype,
+)
+from .lct import _confocal_input
+
+__all__ = ["fk"]
+
+
+@functools.partial(jax.jit, static_argnames=("shape", "n", "interp"))
+def _fk_core(psi, fx, fy, fs, fz, phase, shape, n, interp):
+    """Steps 1–3: ``|φ|²`` on the lattice, ``(N_x, N_y, M)``."""
+    P, Q, S = shape
+    n_x, n_y, m = n
+    buf = jnp.zeros(shape, psi.dtype).at[:n_x, :n_y, :m].set(psi)
+    spec = jnp.fft.rfftn(buf) * phase[None, None, :]  # (P, Q, S//2 + 1), f_s >= 0
+    f_src = jnp.sqrt(fx[:, None, None] ** 2 + fy[None, :, None] ** 2 + fz[None, None, :] ** 2)
+    if interp == "linear":
+        col = jax.vmap(jax.vmap(lambda q, c: jnp.interp(q, fs, c, left=0.0, right=0.0)))
+        stolt = col(f_src, spec)
+    else:
+        df = fs[1] - fs[0]
+        k = jnp.round(f_src / df).astype(jnp.int32)
+        ok = k < fs.shape[0]
+        stolt = jnp.where(ok, jnp.take_along_axis(spec, jnp.clip(k, 0, fs.shape[0] - 1),
+                                                  axis=-1), 0.0)
+    stolt = stolt * (fz[None, None, :] / jnp.maximum(f_src, 1e-12))
+    out = jnp.zeros(shape, spec.dtype).at[:, :, 1:1 + fz.shape[0]].set(stolt)
+    vol = jnp.fft.ifftn(out)[:n_x, :n_y, :m]
+    return jnp.abs(vol) ** 2
+
+
+def fk(measurement: Measurement, grid: VolumeGrid | None = None, *, falloff: bool = True,
+       interp: str = "linear", nmo: bool = False, dtype=None, return_info: bool = False):
+    """f-k migration of a confocal grid scan, resampled onto ``grid``.
+
+    Parameters
+    ----------
+    measurement : Measurement
+        Confocal scan on a regular grid of a planar wall.
+    grid : VolumeGrid, optional
+        Output voxels; the native lattice (:func:`nlosjax.baselines.lattice_grid`) when
+        omitted.
+    falloff : bool
+        Scale the transient by ``t²`` before the square root (the reference), or not.
+    interp : {"linear", "nearest"}
+        Stolt interpolation along ``f_s``: linear (the reference) or nearest sample.
+    nmo : bool
+        Convert a non-confocal scan to confocal first (:func:`nmo_to_confocal`).
+    dtype : optional
+        float32 (default; complex64 FFTs) or float64.
+    return_info : bool
+        Also return a dict with the sizes used.
+
+    Returns
+    -------
+    albedo : (n_x, n_y, n_z) array on ``grid``; ``(albedo, info)`` with ``return_info``.
+
+    Raises
+    ------
+    ValueError
+        If the scan is not confocal (without ``nmo``), not a regular grid, the wall is not
+        planar, or an option is invalid.
+    """
+    measurement, lat = _confocal_input(measurement, nmo)
+    if not isinstance(falloff, bool | np.bool_):
+        raise ValueError(f"falloff: expected True or False, got {falloff!r}")
+    if interp not in ("linear", "nearest"):
+        raise ValueError(f"interp: expected 'linear' or 'nearest', got {interp!r}")
+    if grid is None:
+        grid = lattice_grid(measurement.scan, measurement.time)
+    elif not isinstance(grid, VolumeGrid):
+        raise ValueError(f"grid: expected a nlosjax.VolumeGrid or None, got "
+                         f"{type(grid).__name__}")
+    dt = resolve_dtype(measurement.data, dtype)
+    time = measurement.time
+    t0, w, n_t = float(time.t0), float(time.bin_width), int(time.n_bins)
+    ds = w / 2
+    # sample k sits at half path s = (t0 + (k + 1/2) w) / 2; put the wall at sample 0
+    n_pre = int(round((t0 + w / 2) / w))
+    drop = max(-n_pre, 0)
+    if drop >= n_t:
+        raise ValueError("measurement.time: the whole time window lies before the wall")
+    n_pre = max(n_pre, 0)
+    phi = (t0 + (drop + 0.5) * w) / 2 - n_pre * ds  # |phi| <= ds/2
+    d = lattice_data(measurement, lat)[:, :, drop:].astype(dt)
+    M = n_pre + n_t - drop
+    s_true = ds * np.arange(M) + phi
+    amp = jnp.sqrt(jnp.maximum(d, 0.0))
+    psi = jnp.concatenate([jnp.zeros(d.shape[:2] + (n_pre,), dt), amp], axis=-1)
+    if falloff:
+        psi = psi * jnp.asarray(np.maximum(s_true, 0.0), dt)[None, None, :]
+    n_x, n_y = lat.shape
+    shape = (2 * n_x, 2 * n_y, 2 * M)
+    fx = np.fft.fftfreq(shape[0], lat.pitch[0])
+    fy = np.fft.fftfreq(shape[1], lat.pitch[1])
+    fs = np.fft.rfftfreq(shape[2], ds)
+    fz = fs[1:M]  # positive output frequencies below Nyquist
+    phase = np.exp(-2j * np.pi * fs * phi)
+    cdt = jnp.complex128 if dt == jnp.float64 else jnp.complex64
+    vol = _fk_core(psi, jnp.asarray(fx, dt), jnp.asarray(fy, dt), jnp.asarray(fs, dt),
+                   jnp.asarray(fz, dt), jnp.asarray(phase, cdt), shape, (n_x, n_y, M), interp)
+    # depth samples z_w + k·ds as bins of width ds; voxel averages on the grid
+    src = lat.z_wall + ds * (np.arange(M + 1) - 0.5)
+    z_edges = np.linspace(float(grid.lo[2]), float(grid.hi[2]), grid.shape[2] + 1)
+    h = float(z_edges[1] - z_edges[0])
+    vol = box_resample(vol * ds, jnp.asarray(src, dt), jnp.asarray(z_edges, dt)) / h
+    albedo = lateral_resample(vol, lat, grid)
+    if not return_info:
+        return albedo
+    info = {"padded_shape": shape, "depth_step_m": ds, "time_phase_m": float(phi),
+            "lattice_shape": lat.shape, "lattice_pitch_m": lat.pitch,
+            "fft_mb": float(np.prod(shape) * 2 * dt.itemsize / 2**20)}
+    return albedo, info
+
+
+@register_method("fk")
+def _fk_method(meas, grid, *, falloff=True, interp="linear", nmo=False, dtype=None,
+               timer=None):
+    """f-k migration (Lindell et al. 2019) of a confocal grid scan, resampled onto the grid."""
+    albedo, info = timer("fk", fk, meas, grid, falloff=falloff, interp=interp, nmo=nmo,
+                         dtype=dtype, return_info=True)
+    return albedo, {"options": dict(falloff=bool(falloff), interp=interp, nmo=nmo), "fk": info}

@@ -1,0 +1,232 @@
+"""The light-cone transform (LCT) of O'Toole, Lindell & Wetzstein (Nature 2018).
+
+For a confocal scan of a planar wall the transient of wall point ``(x', y')`` is, with the
+half path ``r = path/2`` and ``v = r²``, ``u = z²`` (depth from the wall),
+
+    v^{3/2} · i(x', y', 2√v) = ∫∫∫ δ(v − u − (x'−x)² − (y'−y)²) · ρ(x, y, √u)/(2√u) dx dy du,
+
+a 3D convolution in ``(x, y, v)`` (O'Toole et al., Eq. 5–8). The reconstruction (the reference
+``cnlos_reconstruction.m``, github.com/computational-imaging/nlos-fk and the LCT code in
+chenyuege/C-NLOS-imaging-based-on-LCT):
+
+1. *radiometric scaling*: multiply by ``t⁴`` for diffuse objects (falloff ``1/r⁴``,
+   ``falloff=True``, the reference's ``isdiffuse``), ``t²`` for retroreflective ones
+   (``falloff="retroreflective"``), nothing with ``falloff=False``;
+2. *resample* ``t → v = (ct/2)²`` onto ``n_v`` uniform bins, integral-preserving (the
+   reference's ``resamplingOperator``: mass of every fine sample, weight ``1/√v``), then pad to
+   a ``2N × 2N × 2n_v`` grid;
+3. *Wiener deconvolution* with the light-cone PSF ``δ(Δv − |Δ|²)`` (unit weight per lateral
+   lag, normalised to unit L2 norm as ``definePsf``) in the 3D FFT domain:
+   ``conj(F)/(|F|² + 1/snr)``, in complex64 by default (as the reference's single precision);
+4. *resample back* ``u → z`` and clamp at zero.
+
+Differences from the reference, all deliberate: the PSF is built from the physical scan pitch
+and ``Δv`` (the reference approximates the pitch as ``2·width/N``); ``interp="linear"`` splits
+each lag between its two nearest ``v`` bins (``"nearest"`` reproduces ``definePsf``'s one-hot);
+the way back to ``z`` uses the exact Jacobian (``ρ(z) = 2z·R(z²)``, as the voxel average of ``R``
+over each voxel's ``u``-interval) where the reference applies the transposed resampling matrix;
+and the LCT's native volume (lateral voxels at the scan points, depth bins uniform in ``z²``) is
+resampled onto the requested :class:`~nlosjax.VolumeGrid` (bilinear laterally, voxel averages
+in depth) so that metrics compare like with like. The lateral resolution is the scan pitch: a
+finer grid only interpolates (paper §4.3).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..geometry import VolumeGrid
+from ..measurement import Measurement
+from ..reconstruction import register_method
+from ._kernels import lag_split, lag_values
+from ._lattice import (
+    ConfocalLattice,
+    box_resample,
+    confocal_lattice,
+    lateral_resample,
+    lattice_data,
+    lattice_grid,
+    resolve_dtype,
+)
+
+__all__ = ["lct", "FALLOFFS", "REFERENCE_SNR"]
+
+FALLOFFS = {True: 2, "diffuse": 2, "retroreflective": 1, False: 0, "none": 0}
+"""Radiometric scaling: ``falloff`` → power ``a`` of ``v = r²`` (``t⁴``: 2, ``t²``: 1)."""
+
+REFERENCE_SNR = {"diffuse": 0.1, "retroreflective": 0.8}
+"""The reference codes' SNR: 0.1 with ``isdiffuse`` (nlos-fk), 0.8 without (LCT, "SU")."""
+
+
+def _check_falloff(falloff):
+    try:
+        return FALLOFFS[falloff]
+    except (KeyError, TypeError):
+        raise ValueError(f"falloff: expected True ('diffuse', t^4), 'retroreflective' (t^2) or "
+                         f"False ('none'), got {falloff!r}") from None
+
+
+def _confocal_input(measurement, nmo, name="measurement"):
+    if not isinstance(measurement, Measurement):
+        raise ValueError(f"{name}: expected a nlosjax.Measurement, got "
+                         f"{type(measurement).__name__}")
+    if measurement.scan.kind != "confocal":
+        if not nmo:
+            raise ValueError(
+                f"{name}.scan: is {measurement.scan.kind!r}, not confocal; LCT and f-k need a "
+                "confocal grid scan: pass nmo=True (or convert with "
+                "nlosjax.baselines.nmo_to_confocal) to emulate one by normal moveout")
+        from .nmo import nmo_to_confocal
+
+        measurement = nmo_to_confocal(measurement)
+    return measurement, confocal_lattice(measurement.scan, f"{name}.scan")
+
+
+def _psf_indices(lat: ConfocalLattice, dv: float, shape, interp):
+    """Lag split of the light-cone PSF on the padded grid ``shape = (2N_x, 2N_y, 2n_v)``."""
+    P, Q, V = shape
+    lx = lag_values(P, lat.shape[0], lat.pitch[0], 0.0)
+    ly = lag_values(Q, lat.shape[1], lat.pitch[1], 0.0)
+    rho2 = lx[:, None] ** 2 + ly[None, :] ** 2
+    n0, w0, w1 = lag_split(rho2, dv, interp)
+    w0 = np.where(n0 < V, w0, 0.0)
+    w1 = np.where(n0 + 1 < V, w1, 0.0)
+    return np.minimum(n0, V - 2), w0, w1
+
+
+@functools.partial(jax.jit, static_argnames=("shape", "n", "power"))
+def _lct_core(d, src_edges, v_edges, n0, w0, w1, inv_snr, shape, n, power):
+    """Steps 1–3 on the lattice: returns ``R`` on the ``u`` bins, ``(N_x, N_y, n_v)``."""
+    P, Q, V = shape
+    n_x, n_y, n_v = n
+    mass = box_resample(d, src_edges, v_edges)  # mass of every v bin
+    dv = v_edges[1] - v_edges[0]
+    vc = 0.5 * (v_edges[1:] + v_edges[:-1])
+    f = mass / dv * (vc**power)[None, None, :] if power else mass / dv
+    buf = jnp.zeros(shape, d.dtype).at[:n_x, :n_y, :n_v].set(f)
+    ia = jnp.arange(P)[:, None]
+    ib = jnp.arange(Q)[None, :]
+    psf = jnp.zeros(shape, d.dtype).at[ia, ib, n0].add(w0).at[ia, ib, n0 + 1].add(w1)
+    psf = psf / jnp.linalg.norm(psf)
+    fpsf = jnp.fft.rfftn(psf)
+    inv = jnp.conj(fpsf) / (jnp.abs(fpsf) ** 2 + inv_snr)
+    vol = jnp.fft.irfftn(jnp.fft.rfftn(buf) * inv, s=shape)[:n_x, :n_y, :n_v]
+    return jnp.maximum(vol, 0.0)
+
+
+def _v_ladder(lat, time, grid, n_v):
+    t0, w, n_t = float(time.t0), float(time.bin_width), int(time.n_bins)
+    t_end = t0 + n_t * w
+    if t_end <= 0:
+        raise ValueError("measurement.time: the whole time window lies before the wall (t_end "
+                         "<= 0)")
+    gz_edges = np.linspace(float(grid.lo[2]), float(grid.hi[2]), grid.shape[2] + 1)
+    u_edges = np.maximum(gz_edges - lat.z_wall, 0.0) ** 2
+    v0 = min(float(u_edges[0]), (max(t0, 0.0) / 2) ** 2)
+    v1 = max(float(u_edges[-1]), (t_end / 2) ** 2)
+    if n_v is None:
+        n_v = int(math.ceil(t_end / w))
+        n_v += n_v % 2
+    n_v = int(n_v)
+    if n_v < 2:
+        raise ValueError(f"n_v: expected at least 2 bins in v = (ct/2)^2, got {n_v}")
+    return np.linspace(v0, v1, n_v + 1), u_edges
+
+
+def lct(measurement: Measurement, grid: VolumeGrid | None = None, *, snr: float = 0.1,
+        falloff=True, interp: str = "linear", n_v: int | None = None, nmo: bool = False,
+        dtype=None, return_info: bool = False):
+    """LCT reconstruction of a confocal grid scan, resampled onto ``grid``.
+
+    Parameters
+    ----------
+    measurement : Measurement
+        Confocal scan on a regular grid of a planar wall (``scan.grid_shape = (n_x, n_y)``).
+    grid : VolumeGrid, optional
+        Output voxels; the LCT's native lattice (:func:`nlosjax.baselines.lattice_grid`: voxels
+        at the scan points, depth ``w/2``) when omitted.
+    snr : float
+        Wiener SNR (relative to the unit-power PSF). The reference codes use 0.1 with the
+        diffuse scaling and 0.8 with the retroreflective one (:data:`REFERENCE_SNR`).
+    falloff : {True, "diffuse", "retroreflective", False, "none"}
+        Radiometric scaling of the transients: ``t⁴`` (diffuse, the default), ``t²``, or none.
+    interp : {"linear", "nearest"}
+        PSF discretisation: each lateral lag split between its two nearest ``v`` bins, or all
+        of it in the nearest one (the reference's ``definePsf``).
+    n_v : int, optional
+        Bins in ``v = (ct/2)²``; by default the number of time bins from the wall to the end of
+        the window (the reference's ``M``).
+    nmo : bool
+        Convert a non-confocal scan to confocal first (:func:`nmo_to_confocal`); without it a
+        non-confocal scan raises.
+    dtype : optional
+        Real dtype of the computation: float32 (default; complex64 FFTs, as the reference) or
+        float64.
+    return_info : bool
+        Also return a dict with the ladder, padded shape and memory.
+
+    Returns
+    -------
+    albedo : (n_x, n_y, n_z) array on ``grid``; ``(albedo, info)`` with ``return_info``.
+
+    Raises
+    ------
+    ValueError
+        If the scan is not confocal (without ``nmo``), not a regular grid, or the wall is not
+        planar; if an option is invalid.
+    """
+    measurement, lat = _confocal_input(measurement, nmo)
+    power = _check_falloff(falloff)
+    snr = float(snr)
+    if not (math.isfinite(snr) and snr > 0):
+        raise ValueError(f"snr: expected a positive number, got {snr}")
+    if interp not in ("linear", "nearest"):
+        raise ValueError(f"interp: expected 'linear' or 'nearest', got {interp!r}")
+    if grid is None:
+        grid = lattice_grid(measurement.scan, measurement.time)
+    elif not isinstance(grid, VolumeGrid):
+        raise ValueError(f"grid: expected a nlosjax.VolumeGrid or None, got "
+                         f"{type(grid).__name__}")
+    dt = resolve_dtype(measurement.data, dtype)
+    time = measurement.time
+    v_edges, u_edges = _v_ladder(lat, time, grid, n_v)
+    n_v = len(v_edges) - 1
+    dv = float(v_edges[1] - v_edges[0])
+    # source bins in v (bins wholly before the wall carry no signal and are dropped)
+    t0, w, n_t = float(time.t0), float(time.bin_width), int(time.n_bins)
+    p_edges = t0 + w * np.arange(n_t + 1)
+    k0 = int(np.searchsorted(p_edges, 0.0, side="right")) - 1
+    k0 = max(k0, 0)
+    src = (np.maximum(p_edges[k0:], 0.0) / 2) ** 2
+    n_x, n_y = lat.shape
+    shape = (2 * n_x, 2 * n_y, 2 * n_v)
+    n0, w0, w1 = _psf_indices(lat, dv, shape, interp)
+    d = lattice_data(measurement, lat)[:, :, k0:].astype(dt)
+    R = _lct_core(d, jnp.asarray(src, dt), jnp.asarray(v_edges, dt),
+                  jnp.asarray(n0, jnp.int32), jnp.asarray(w0, dt), jnp.asarray(w1, dt),
+                  jnp.asarray(1.0 / snr, dt), shape, (n_x, n_y, n_v), power)
+    # back to z: mean of rho over each voxel = (integral of R over its u-interval) / h
+    h = float(grid.hi[2] - grid.lo[2]) / grid.shape[2]
+    vol = box_resample(R * dv, jnp.asarray(v_edges, dt), jnp.asarray(u_edges, dt)) / h
+    albedo = lateral_resample(vol, lat, grid)
+    if not return_info:
+        return albedo
+    info = {"n_v": n_v, "v_range_m2": (float(v_edges[0]), float(v_edges[-1])),
+            "padded_shape": shape, "lattice_shape": lat.shape, "lattice_pitch_m": lat.pitch,
+            "fft_mb": float(np.prod(shape[:2]) * (shape[2] // 2 + 1) * 2 * dt.itemsize / 2**20)}
+    return albedo, info
+
+
+@register_method("lct")
+def _lct_method(meas, grid, *, snr=0.1, falloff=True, interp="linear", n_v=None, nmo=False,
+                dtype=None, timer=None):
+    """LCT (O'Toole et al. 2018) of a confocal grid scan, resampled onto the grid."""
+    albedo, info = timer("lct", lct, meas, grid, snr=snr, falloff=falloff, interp=interp,
+                         n_v=n_v, nmo=nmo, dtype=dtype, return_info=True)
+    return albedo, {"options": dict(snr=float(snr), falloff=falloff, interp=interp,
+                                    n_v=info["n_v"], nmo=nmo), "lct": info}

@@ -1,0 +1,52 @@
+"""Small simulated captures shared by the baseline tests (kept small: 2-core CI)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import nlosjax as nj
+from nlosjax import simulate as sim
+
+WALL = 0.5  # m, side of the scanned square
+POINT = np.array([0.04, -0.05, 0.40])
+
+
+def confocal_scan(n=24, width=WALL):
+    pts = nj.Scan.grid((0.0, 0.0), width, (n, n))
+    return nj.Scan.confocal(pts, grid_shape=(n, n))
+
+
+def render_points(scan, time, positions):
+    s = sim.point_targets(np.atleast_2d(positions))
+    return nj.Measurement(scan, time, sim.render_points(scan, time, s.points, s.normals,
+                                                        s.albedo, s.area, cosines=False))
+
+
+def peak_position(albedo, grid):
+    a = np.asarray(albedo)
+    i = np.unravel_index(np.argmax(a), a.shape)
+    return np.array([ax[j] for ax, j in zip(grid_axes(grid), i, strict=True)]), i
+
+
+def grid_axes(grid):
+    lo, hi = np.asarray(grid.lo, float), np.asarray(grid.hi, float)
+    return [lo[a] + (np.arange(n) + 0.5) * (hi[a] - lo[a]) / n for a, n in enumerate(grid.shape)]
+
+
+@pytest.fixture(scope="module")
+def point_capture():
+    """A point 0.40 m behind a 0.5 m wall, confocal 24 x 24, 150 bins of 1 cm."""
+    scan = confocal_scan(24)
+    time = nj.TimeAxis(0.0, 0.01, 150)
+    return render_points(scan, time, POINT), POINT
+
+
+@pytest.fixture(scope="module")
+def plane_capture():
+    """A 0.2 m square facing the wall at z = 0.35 m (cosines on), confocal 24 x 24."""
+    scan = confocal_scan(24)
+    time = nj.TimeAxis(0.0, 0.01, 150)
+    scene = sim.Scene.from_parts((sim.plane((0.0, 0.0, 0.35), 0.2), 1.0), name="plane")
+    data = sim.render_mesh(scan, time, scene, 8000, cosines=True)
+    return nj.Measurement(scan, time, data), scene

@@ -144,6 +144,15 @@ def gram_backprojection(meas: Measurement, grid: VolumeGrid, *, falloff, interp,
                  pair_chunk=pair_chunk), "voxel"
 
 
+def wiener_lambda(G: GramOperator, b, snr, timer):
+    """``λ`` of the Wiener filter: ``1/snr``, or chosen by GCV when ``snr == "gcv"``."""
+    if snr == "gcv":
+        from .tuning import choose_wiener_lambda
+
+        return float(timer("lambda", lambda: choose_wiener_lambda(G, b)[0]))
+    return 1.0 / _check_positive("snr", snr)
+
+
 def _check_positive(name, v):
     v = float(v)
     if not v > 0:
@@ -152,24 +161,31 @@ def _check_positive(name, v):
 
 
 @register_method("gram-wiener")
-def _gram_wiener(meas, grid, *, falloff=False, interp="linear", kernel="sampled", snr=100.0,
+def _gram_wiener(meas, grid, *, falloff=False, interp="linear", kernel="sampled", snr="gcv",
                  fast_bp="auto", kernel_options=None, pair_chunk=None, timer=None):
-    """One backprojection and a Wiener deconvolution with the Gram kernel."""
-    snr = _check_positive("snr", snr)
+    """One backprojection and a Wiener deconvolution with the Gram kernel.
+
+    ``snr``: a number (``λ = 1/snr`` relative to ``max|f̂|²``) or ``"gcv"`` (default): ``λ``
+    chosen by generalised cross-validation on the backprojection, no ground truth needed
+    (:func:`nlosjax.tuning.choose_wiener_lambda`; a fixed default of 100 left the demo's and
+    the real captures' reconstructions featureless).
+    """
     bp, path = gram_backprojection(meas, grid, falloff=falloff, interp=interp,
                                    pair_chunk=pair_chunk, fast=fast_bp, timer=timer)
     k = timer("kernel", gram_kernel, meas, grid, kernel, falloff=falloff, interp=interp,
               kernel_options=kernel_options, pair_chunk=pair_chunk)
     G = k.operator(grid, dtype=bp.dtype)
-    rho = timer("deconvolution", wiener, G, bp.astype(G.kernel_hat.real.dtype), 1.0 / snr)
+    b = bp.astype(G.kernel_hat.real.dtype)
+    lam = wiener_lambda(G, b, snr, timer)
+    rho = timer("deconvolution", wiener, G, b, lam)
     return rho, {"options": dict(falloff=falloff, interp=interp, kernel=k.method, snr=snr,
-                                 fast_bp=fast_bp), "backprojection": path,
+                                 fast_bp=fast_bp), "backprojection": path, "lambda": lam,
                  "kernel_info": {kk: v for kk, v in k.info.items() if not isinstance(v, list)}}
 
 
 @register_method("gram-cg")
 def _gram_cg(meas, grid, *, falloff=False, interp="linear", kernel="sampled", rtol=1e-4,
-             max_steps=50, solver="lsmr", warm_start=None, snr=100.0, fast_bp="auto",
+             max_steps=50, solver="lsmr", warm_start=None, snr="gcv", fast_bp="auto",
              kernel_options=None, pair_chunk=None, timer=None):
     """One backprojection and the least-squares solve of P2 (``warm_start="wiener"``)."""
     rtol = _check_positive("rtol", rtol)
@@ -181,7 +197,7 @@ def _gram_cg(meas, grid, *, falloff=False, interp="linear", kernel="sampled", rt
     b = bp.astype(G.kernel_hat.real.dtype)
     x0 = None
     if warm_start == "wiener":
-        x0 = timer("warm_start", wiener, G, b, 1.0 / _check_positive("snr", snr))
+        x0 = timer("warm_start", wiener, G, b, wiener_lambda(G, b, snr, timer))
     elif warm_start is not None:
         raise ValueError(f"warm_start: expected None or 'wiener', got {warm_start!r}")
     rho, info = timer("deconvolution", gram_cg, G, b, rtol, int(max_steps), x0,

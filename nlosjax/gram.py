@@ -76,7 +76,8 @@ def _snap(grid: VolumeGrid, point) -> np.ndarray:
 
 def psf(scan: Scan, time: TimeAxis, grid: VolumeGrid, point, *, falloff: bool = False,
         interp: str = "linear", normalize: bool = True, power: int | None = None,
-        kernel_shape=None, pair_chunk=None, dtype=None) -> Float[Array, "kx ky kz"]:
+        kernel_shape=None, pair_chunk=None, dtype=None, fast_bp: bool | str = False
+        ) -> Float[Array, "kx ky kz"]:
     """Exact Gram column ``AᵀA δ_x`` (``falloff=True``) or ``(A>0)ᵀA δ_x`` (``falloff=False``).
 
     Parameters
@@ -94,6 +95,11 @@ def psf(scan: Scan, time: TimeAxis, grid: VolumeGrid, point, *, falloff: bool = 
     kernel_shape : tuple, optional
         Shape of the kernel grid, odd sizes, centred on the point; default
         :func:`kernel_shape_for`. Kernel voxels not in front of the wall are zero.
+    fast_bp : bool or "auto"
+        ``"auto"``: backproject with the O(n³ log n) confocal backprojection of
+        :mod:`nlosjax.baselines` when it applies (``falloff=False``, confocal grid scan on a planar
+        wall; 2× time oversampling, ~1 % error on a PSF) — the calibration's dominant cost. ``False``
+        (default): the exact voxel-driven operator, so the PSF is the exact Gram column.
 
     Returns
     -------
@@ -124,8 +130,21 @@ def psf(scan: Scan, time: TimeAxis, grid: VolumeGrid, point, *, falloff: bool = 
         lo[2] = z_of[first] - h[2] / 2
         hi = xc + (np.array(ks) - c - 0.5) * h
         sub = VolumeGrid(lo, hi, (ks[0], ks[1], ks[2] - first))
-        vals = backproject_data(scan, time, data, sub, falloff=falloff, interp=interp,
-                                pair_chunk=pair_chunk)
+        vals = None
+        if fast_bp and not falloff:
+            from .baselines import fast_backprojection_applies, fast_confocal_backproject
+            from .measurement import Measurement
+
+            if fast_backprojection_applies(scan, sub):
+                vals = fast_confocal_backproject(Measurement(scan, time, data), sub,
+                                                 falloff=False, interp=interp, cache=False,
+                                                 oversample=2.0)
+            elif fast_bp is True:
+                raise ValueError("fast_bp: the fast confocal backprojection does not apply to "
+                                 "this scan (confocal grid scan on a planar wall needed)")
+        if vals is None:
+            vals = backproject_data(scan, time, data, sub, falloff=falloff, interp=interp,
+                                    pair_chunk=pair_chunk)
         out = out.at[:, :, first:].set(vals.astype(dtype))
     if normalize:
         out = out * xc[2] ** (depth_power(scan, falloff) if power is None else power)

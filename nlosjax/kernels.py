@@ -154,7 +154,7 @@ def rank1(stack):
 def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: bool = False,
                    interp: str = "linear", n_samples: int = 3, fractions=None,
                    kernel_shape=None, power: int | None = None, cache=None,
-                   pair_chunk=None) -> Kernel:
+                   pair_chunk=None, fast_bp: bool | str = "auto") -> Kernel:
     """Kernel from PSFs at ``n_samples³`` points of the grid, aligned, rank-1 (SVD).
 
     Parameters
@@ -163,6 +163,9 @@ def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: boo
         ``False``: the alternative Gram ``(A>0)ᵀA``; ``True``: ``AᵀA``.
     power : int, optional
         Depth weight ``z^-power``; default :func:`nlosjax.gram.depth_power` (2, 4 or 6).
+    fast_bp : bool or "auto"
+        PSFs by the fast confocal backprojection where it applies (see :func:`psf`); it cut the
+        calibration for the paper's bunny on a 64×64×32 grid from 165 s to 20–40 s here.
     n_samples, fractions
         Sample points at the given fractions of the box along each axis (default the centres
         of ``n_samples`` equal cells).
@@ -180,7 +183,7 @@ def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: boo
     q = depth_power(scan, falloff) if power is None else int(power)
     opts = dict(kind="sampled", falloff=bool(falloff), interp=interp, n=int(n_samples),
                 fractions=None if fractions is None else list(map(float, fractions)), ks=ks,
-                power=q)
+                power=q, fast_bp=str(fast_bp))
     folder = _resolve_cache(cache)
     key = _geometry_key(scan, time, grid, **opts)
     hit = _load_cached(folder, key)
@@ -188,7 +191,7 @@ def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: boo
         return hit
     pts = _sample_points(grid, n_samples, fractions)
     stack = jnp.stack([psf(scan, time, grid, p, falloff=falloff, interp=interp, power=q,
-                           kernel_shape=ks, pair_chunk=pair_chunk)
+                           kernel_shape=ks, pair_chunk=pair_chunk, fast_bp=fast_bp)
                        for p in progress(pts, desc="kernel PSFs")])
     kernel, coef, energy = rank1(stack)
     info = {"energy_fraction": float(energy), "n_psfs": int(len(pts)),

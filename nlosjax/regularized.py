@@ -18,7 +18,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .deconv import _check_positive, gram_backprojection, gram_kernel, wiener
+from .deconv import _check_positive, gram_backprojection, gram_kernel, wiener, wiener_lambda
 from .geometry import Scan, TimeAxis, VolumeGrid
 from .gram import GramOperator
 from .operators import backproject_data, forward
@@ -144,7 +144,7 @@ def _warm(G, b, warm_start, snr, timer):
         return None
     if warm_start != "wiener":
         raise ValueError(f"warm_start: expected None or 'wiener', got {warm_start!r}")
-    return timer("warm_start", wiener, G, b, 1.0 / _check_positive("snr", snr))
+    return timer("warm_start", wiener, G, b, wiener_lambda(G, b, snr, timer))
 
 
 def _gram_regularised(name, solver, meas, grid, falloff, interp, kernel, prior_opts, warm_start,
@@ -168,7 +168,7 @@ def _gram_regularised(name, solver, meas, grid, falloff, interp, kernel, prior_o
 @register_method("gram-fista")
 def _gram_fista(meas, grid, *, falloff=False, interp="linear", kernel="sampled", nonneg=True,
                 l1=0.0, tv=0.0, tv_isotropic=True, tv_iterations=30, rtol=1e-4, max_steps=200,
-                stepsize="power", warm_start=None, snr=100.0, fast_bp="auto",
+                stepsize="power", warm_start=None, snr="gcv", fast_bp="auto",
                 kernel_options=None, pair_chunk=None, timer=None):
     """Regularised Gram deconvolution by FISTA (priors on the albedo exactly)."""
     if stepsize not in ("power", "backtracking") and not isinstance(stepsize, int | float):
@@ -184,7 +184,7 @@ def _gram_fista(meas, grid, *, falloff=False, interp="linear", kernel="sampled",
 @register_method("gram-admm")
 def _gram_admm(meas, grid, *, falloff=False, interp="linear", kernel="sampled", nonneg=True,
                l1=0.0, tv=0.0, tv_isotropic=True, tv_iterations=30, rtol=1e-4, max_steps=1000,
-               mu=0.05, adapt=True, warm_start=None, snr=100.0, fast_bp="auto",
+               mu=0.05, adapt=True, warm_start=None, snr="gcv", fast_bp="auto",
                kernel_options=None, pair_chunk=None, timer=None):
     """Regularised Gram deconvolution by ADMM with the exact Fourier-domain x-update (priors
     act on the depth-weighted albedo ``u = d(z)ρ``; see :class:`nlosjax.solvers.ADMM`)."""

@@ -282,3 +282,15 @@ def test_measured_depth_powers():
             slope = -np.polyfit(np.log(zs), np.log(mass), 1)[0]
             q = gram.depth_power(scan, falloff)
             assert abs(slope - q) < 0.75, (scan.kind, falloff, slope, q)
+
+
+def test_psf_by_fast_backprojection_matches_the_exact_column():
+    scan = nj.Scan.confocal(nj.Scan.grid((0.0, 0.0), 0.6, (16, 16)), grid_shape=(16, 16))
+    grid = nj.VolumeGrid([-0.1, -0.1, 0.3], [0.1, 0.1, 0.5], (8, 8, 7))
+    exact = gram.psf(scan, TIME, grid, (0.0, 0.0, 0.4))
+    fast = gram.psf(scan, TIME, grid, (0.0, 0.0, 0.4), fast_bp=True)
+    err = float(jnp.linalg.norm(fast - exact) / jnp.linalg.norm(exact))
+    assert err < 1e-2
+    with pytest.raises(ValueError, match="fast_bp"):
+        gram.psf(nj.Scan.exhaustive(scan.sensor_points[:3], scan.sensor_points[3:9]), TIME,
+                 grid, (0.0, 0.0, 0.4), fast_bp=True)

@@ -98,9 +98,11 @@ def main():
             print(f"{'method':<12}{'bp s':>8}{'deconv s':>10}{'kernel s':>10}{'iters':>7}"
                   f"{'mean mm':>9}{'median mm':>11}{'rmse mm':>9}{'IoU':>6}")
             for name, opts in methods:
-                # warm-up run (compilation, kernel calibration cached), then the timed run
+                # warm-up run (compilation, kernel calibration cached), then the timed run;
+                # the full solve runs once (its compile time is a small part of it)
                 first = nj.reconstruct(meas, grid, method=name, **opts)
-                r = nj.reconstruct(meas, grid, method=name, **opts)
+                r = first if name.startswith("full") else nj.reconstruct(meas, grid, method=name,
+                                                                         **opts)
                 s = metrics.score(np.asarray(r.albedo, np.float64), grid, gt_depth, mask)
                 i = r.info
                 dec = i.get("time_deconvolution_s", i.get("time_filter_s", i.get("time_solve_s",

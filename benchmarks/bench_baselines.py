@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
@@ -45,6 +44,7 @@ import numpy as np
 import nlosjax as nj
 from nlosjax import metrics
 from nlosjax import simulate as sim
+from nlosjax._platform import describe
 from nlosjax.baselines import (
     fast_backprojection_applies,
     fast_backprojector,
@@ -62,18 +62,7 @@ METHODS = [("bp", {}), ("fbp", {}), ("gram-wiener", {}),
 # helpers
 # ---------------------------------------------------------------------------------------------
 def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    dev = jax.devices()[0]
-    return (f"{cpu} | {os.cpu_count()} cores | jax {jax.__version__} | device "
-            f"{dev.platform}:{dev.device_kind}")
+    return describe()
 
 
 def best_time(fn, *args, repeat=3):

@@ -26,16 +26,10 @@ import time
 
 
 def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} logical cores, {platform.system()} {platform.release()}"
+    # the parent never imports jax (the children set XLA_FLAGS before importing it)
+    from nlosjax._platform import describe
+
+    return f"{describe(jax_device=False)} | {platform.system()} {platform.release()}"
 
 
 def _child(n: int, repeat: int, quick: bool) -> dict:

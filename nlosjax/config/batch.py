@@ -51,6 +51,7 @@ from typing import Any
 
 import numpy as np
 
+from .._platform import cpu_model
 from ..io.atomic import atomic_path, write_hdf5_atomic, write_text_atomic
 from ..progress import progress
 from . import schema as S
@@ -231,17 +232,6 @@ def _git() -> dict:
     return out
 
 
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def environment() -> dict:
     """Package versions, device, git revision, host and command line (once per batch)."""
     import jax
@@ -251,7 +241,7 @@ def environment() -> dict:
         "versions": _versions(),
         "device": {"device": str(dev), "platform": dev.platform,
                    "kind": getattr(dev, "device_kind", None), "count": jax.device_count(),
-                   "cpu": _cpu_model(),
+                   "cpu": cpu_model(),
                    "cores": (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
                              else os.cpu_count()),
                    "x64": bool(jax.config.jax_enable_x64)},

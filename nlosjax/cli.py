@@ -15,6 +15,20 @@ PLUGINS = ("nlosjax.io.cli", "nlosjax.simulate.cli", "nlosjax.device.cli",
            "nlosjax.config.cli")
 
 
+def parse_options(items) -> dict:
+    """``KEY=VALUE`` strings to a dict, values parsed as JSON when they are JSON."""
+    options = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ValueError(f"--option: expected KEY=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        try:
+            options[key] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key] = value
+    return options
+
+
 def _reconstruct(args) -> int:
     import numpy as np
 
@@ -22,15 +36,10 @@ def _reconstruct(args) -> int:
     from nlosjax.io.atomic import write_hdf5_atomic
 
     meas = nj.load(args.input)
-    options = {}
-    for item in args.option or []:
-        if "=" not in item:
-            raise SystemExit(f"--option: expected KEY=VALUE, got {item!r}")
-        key, value = item.split("=", 1)
-        try:
-            options[key] = json.loads(value)
-        except json.JSONDecodeError:
-            options[key] = value
+    try:
+        options = parse_options(args.option)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
     grid = None
     if args.grid is not None:
         grid = nj.VolumeGrid(args.grid[0:3], args.grid[3:6], tuple(int(v) for v in args.grid[6:9]))

@@ -97,9 +97,9 @@ def psf(scan: Scan, time: TimeAxis, grid: VolumeGrid, point, *, falloff: bool = 
         :func:`kernel_shape_for`. Kernel voxels not in front of the wall are zero.
     fast_bp : bool or "auto"
         ``"auto"``: backproject with the O(n³ log n) confocal backprojection of
-        :mod:`nlosjax.baselines` when it applies (``falloff=False``, confocal grid scan on a planar
-        wall; 2× time oversampling, ~1 % error on a PSF) — the calibration's dominant cost. ``False``
-        (default): the exact voxel-driven operator, so the PSF is the exact Gram column.
+        :mod:`nlosjax.baselines` when it applies (``falloff=False``, confocal grid scan on a
+        planar wall; 2× time oversampling, ~1 % error on a PSF) — the calibration's dominant
+        cost. ``False`` (default): the exact voxel-driven operator, the exact Gram column.
 
     Returns
     -------

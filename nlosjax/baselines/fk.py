@@ -37,10 +37,9 @@ from ._lattice import (
     box_resample,
     lateral_resample,
     lattice_data,
-    lattice_grid,
     resolve_dtype,
 )
-from .lct import _confocal_input
+from .lct import _confocal_input, _interp_and_grid
 
 __all__ = ["fk"]
 
@@ -103,13 +102,7 @@ def fk(measurement: Measurement, grid: VolumeGrid | None = None, *, falloff: boo
     measurement, lat = _confocal_input(measurement, nmo)
     if not isinstance(falloff, bool | np.bool_):
         raise ValueError(f"falloff: expected True or False, got {falloff!r}")
-    if interp not in ("linear", "nearest"):
-        raise ValueError(f"interp: expected 'linear' or 'nearest', got {interp!r}")
-    if grid is None:
-        grid = lattice_grid(measurement.scan, measurement.time)
-    elif not isinstance(grid, VolumeGrid):
-        raise ValueError(f"grid: expected a nlosjax.VolumeGrid or None, got "
-                         f"{type(grid).__name__}")
+    grid = _interp_and_grid(measurement, interp, grid)
     dt = resolve_dtype(measurement.data, dtype)
     time = measurement.time
     t0, w, n_t = float(time.t0), float(time.bin_width), int(time.n_bins)

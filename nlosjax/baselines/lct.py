@@ -71,6 +71,18 @@ def _check_falloff(falloff):
                          f"False ('none'), got {falloff!r}") from None
 
 
+def _interp_and_grid(measurement, interp, grid):
+    """Check ``interp``; the requested grid, or the scan's native lattice when ``None``."""
+    if interp not in ("linear", "nearest"):
+        raise ValueError(f"interp: expected 'linear' or 'nearest', got {interp!r}")
+    if grid is None:
+        return lattice_grid(measurement.scan, measurement.time)
+    if not isinstance(grid, VolumeGrid):
+        raise ValueError(f"grid: expected a nlosjax.VolumeGrid or None, got "
+                         f"{type(grid).__name__}")
+    return grid
+
+
 def _confocal_input(measurement, nmo, name="measurement"):
     if not isinstance(measurement, Measurement):
         raise ValueError(f"{name}: expected a nlosjax.Measurement, got "
@@ -185,13 +197,7 @@ def lct(measurement: Measurement, grid: VolumeGrid | None = None, *, snr: float 
     snr = float(snr)
     if not (math.isfinite(snr) and snr > 0):
         raise ValueError(f"snr: expected a positive number, got {snr}")
-    if interp not in ("linear", "nearest"):
-        raise ValueError(f"interp: expected 'linear' or 'nearest', got {interp!r}")
-    if grid is None:
-        grid = lattice_grid(measurement.scan, measurement.time)
-    elif not isinstance(grid, VolumeGrid):
-        raise ValueError(f"grid: expected a nlosjax.VolumeGrid or None, got "
-                         f"{type(grid).__name__}")
+    grid = _interp_and_grid(measurement, interp, grid)
     dt = resolve_dtype(measurement.data, dtype)
     time = measurement.time
     v_edges, u_edges = _v_ladder(lat, time, grid, n_v)

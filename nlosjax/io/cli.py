@@ -6,16 +6,9 @@ import json
 
 
 def _parse_options(items):
-    options = {}
-    for item in items or []:
-        if "=" not in item:
-            raise ValueError(f"--option: expected KEY=VALUE, got {item!r}")
-        key, value = item.split("=", 1)
-        try:
-            options[key] = json.loads(value)
-        except json.JSONDecodeError:
-            options[key] = value
-    return options
+    from ..cli import parse_options  # one KEY=VALUE parser for every sub-command
+
+    return parse_options(items)
 
 
 def format_info(d: dict) -> str:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import confocal_scan
+from baseline_helpers import confocal_scan
 
 import nlosjax as nj
 from nlosjax import simulate as sim

@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import POINT, confocal_scan, grid_axes, peak_position, render_points
+from baseline_helpers import POINT, confocal_scan, grid_axes, peak_position, render_points
 
 import nlosjax as nj
 from nlosjax import metrics

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import POINT, peak_position, render_points
+from baseline_helpers import POINT, peak_position, render_points
 
 import nlosjax as nj
 from nlosjax.baselines import fk, lattice_grid, lct, nmo_to_confocal

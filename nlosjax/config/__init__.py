@@ -5,6 +5,8 @@
 * :mod:`~nlosjax.config.template`: the commented template that ``nlosjax config new`` writes;
 * :mod:`~nlosjax.config.batch`: ``nlosjax run`` (:func:`run_batch`): per-run albedo, MIP images,
   metrics, timings and provenance, atomic and restartable;
+* :mod:`~nlosjax.config.cluster`: ``nlosjax run --cluster`` (:func:`run_batch_cluster`): the same
+  batch with its runs as tasks on Dask distributed workers (optional ``nlosjax[cluster]``);
 * :mod:`~nlosjax.config.report`: the table and the plot of speed against error with the Pareto
   front (:func:`write_report`).
 
@@ -26,6 +28,7 @@ _EXPORTS = {
     "write_template": "template",
     "run_batch": "batch",
     "BatchResult": "batch",
+    "run_batch_cluster": "cluster",
     "write_report": "report",
     "collect": "report",
     "pareto_front": "report",

@@ -30,6 +30,10 @@ fails records its error and the batch goes on. At the end the batch writes ``DIR
 (every config and run with its status) and the report (:mod:`nlosjax.config.report`). Runs
 that share their data (methods and method sweeps of one data point) share one loaded or
 simulated measurement.
+
+:func:`nlosjax.config.cluster.run_batch_cluster` (``nlosjax run --cluster``) runs the same
+batch on Dask workers: the planning, skipping, one-run code (:func:`_attempt`) and the end
+(:func:`_finish`) are shared, only the loop over the runs differs.
 """
 
 from __future__ import annotations
@@ -368,6 +372,13 @@ def _ground_truth(run: S.Run, scene, grid) -> _Truth:
     return _Truth(depth, mask, occ, pts)
 
 
+def _reference_folder(run: S.Run, out: Path) -> Path:
+    """``<name>/_reference/<method>-<hash of data, grid and reference>``."""
+    ref = run.config.metrics.reference
+    key = S._hash({"grid": run.grid_key, "ref": S.to_plain(ref)})[:12]
+    return Path(out) / run.name / "_reference" / f"{ref.method}-{key}"
+
+
 def _reference(run: S.Run, prepared: _Prepared, grid, out: Path):
     """The reference volume (computed once, stored under ``<name>/_reference/``)."""
     import h5py
@@ -375,8 +386,7 @@ def _reference(run: S.Run, prepared: _Prepared, grid, out: Path):
     from ..reconstruction import reconstruct
 
     ref = run.config.metrics.reference
-    key = S._hash({"grid": run.grid_key, "ref": S.to_plain(ref)})[:12]
-    folder = out / run.name / "_reference" / f"{ref.method}-{key}"
+    folder = _reference_folder(run, out)
     if is_finished(folder):
         with h5py.File(folder / "albedo.h5", "r") as f:
             return np.asarray(f["albedo"][...], np.float64)
@@ -550,6 +560,120 @@ def _load_all(configs, say):
     return loaded, errors
 
 
+def _plan(configs, out, say) -> tuple[list, list, list]:
+    """Load and expand the configs: ``(loaded, config_errors, runs)`` in batch order."""
+    loaded, config_errors = _load_all(list(configs), say)
+    return loaded, config_errors, [r for _, rs in loaded for r in rs]
+
+
+def _context(out: Path, sha256: dict, env: dict) -> dict:
+    """What :func:`_attempt` needs besides the run: caches of shared data (one process's),
+    the config hashes (by config name) and the environment for the provenance."""
+    return {"data": _Cache(1), "grids": _Cache(4), "truth": _Cache(2), "refs": _Cache(2),
+            "out": Path(out), "environment": env, "sha256": dict(sha256)}
+
+
+def _hashes(loaded) -> dict:
+    return {lc.name: lc.sha256 for lc, _ in loaded}
+
+
+def _skip(run: S.Run, folder: Path) -> RunResult:
+    return RunResult(run.name, run.run_id, run.method.method, run.params, "skipped", folder)
+
+
+def _attempt(run: S.Run, folder: Path, ctx: dict) -> tuple[RunResult, str]:
+    """Run one run from a clean folder and write its ``result.json`` (``ok`` or ``failed``).
+
+    The one code path of a run, in the local batch and on a cluster worker. Returns the
+    result and the line to print. An interruption (KeyboardInterrupt, a killed process) leaves
+    no ``result.json``, so the run is redone next time.
+    """
+    rr = RunResult(run.name, run.run_id, run.method.method, run.params, "ok", folder)
+    t0 = time.perf_counter()
+    _clean(folder)
+    ctx["started_run"] = _now()
+    try:
+        done = _execute(run, folder, ctx)
+        rr.elapsed_s = time.perf_counter() - t0
+        _write_json(folder / "result.json", {
+            "status": "ok", "name": run.name, "run_id": run.run_id,
+            "method": run.method.method, "label": run.method.name,
+            "params": run.params, "files": done["files"], "elapsed_s": rr.elapsed_s,
+            "finished": _now()})
+        rec = done["record"]
+        t = rec["timings"].get("time_warm_s", rec["timings"].get("time_total_s"))
+        err = rec["metrics"].get("depth_rmse", rec["metrics"].get("ref_volume_error"))
+        extra = "" if err is None else (
+            f", depth RMSE {err * 1e3:.1f} mm" if "depth_rmse" in rec["metrics"]
+            else f", ref. error {err:.3f}")
+        line = f"ok in {rr.elapsed_s:.1f} s (reconstruction {t:.2f} s{extra})"
+    except _RunError as exc:
+        rr.status, rr.error = "failed", str(exc)
+        rr.elapsed_s = time.perf_counter() - t0
+        _write_failed(run, folder, exc.stage, exc.exc, rr.elapsed_s)
+        line = f"FAILED ({exc})"
+    return rr, line
+
+
+def _write_failed(run: S.Run, folder: Path, stage: str, exc: BaseException,
+                  elapsed_s: float) -> None:
+    _write_json(folder / "result.json", {
+        "status": "failed", "name": run.name, "run_id": run.run_id,
+        "method": run.method.method, "label": run.method.name,
+        "params": run.params, "stage": stage,
+        "error": f"{type(exc).__name__}: {exc}",
+        "traceback": "".join(traceback.format_exception(exc)),
+        "elapsed_s": elapsed_s, "finished": _now()})
+
+
+class _Say:
+    """Per-run lines: to ``log``, through the progress bar while one is attached, or printed."""
+
+    def __init__(self, quiet: bool, log):
+        self.quiet, self.log, self.bar = quiet, log, None
+
+    def __call__(self, text: str) -> None:
+        if self.quiet:
+            return
+        if self.log is not None:
+            self.log(text)
+        elif self.bar is not None:
+            self.bar.write(text, file=sys.stdout)
+        else:
+            print(text, flush=True)
+
+
+def _finish(out: Path, started: str, loaded, config_errors, runs, results, interrupted: bool,
+            report: bool, say, extra: dict | None = None) -> BatchResult:
+    """``batch.json``, the report and the summary line (both runners)."""
+    result = BatchResult(out, results, config_errors, interrupted)
+    _write_json(out / "batch.json", {
+        "started": started, "finished": _now(), "interrupted": interrupted,
+        **(extra or {}),
+        "configs": [{"name": lc.name, "source": None if lc.source is None else str(lc.source),
+                     "sha256": lc.sha256, "runs": len(rs)} for lc, rs in loaded],
+        "config_errors": [{"source": s, "error": e} for s, e in config_errors],
+        "runs": [{"name": r.name, "run_id": r.run_id, "method": r.method, "params": r.params,
+                  "status": r.status, "error": r.error,
+                  "folder": os.path.relpath(r.folder, out), "elapsed_s": r.elapsed_s}
+                 for r in results],
+        "counts": {s: sum(r.status == s for r in results) for s in ("ok", "skipped", "failed")},
+    })
+    if report and any(r.status in ("ok", "skipped") for r in results):
+        from .report import write_report
+
+        try:
+            result.report = write_report(out)
+        except Exception as exc:  # the report is a view of the results; they are safe
+            say(f"report failed: {type(exc).__name__}: {exc}")
+    n_ok = sum(r.status in ("ok", "skipped") for r in results)
+    say(f"{n_ok} of {len(runs)} runs finished ({sum(r.status == 'skipped' for r in results)} "
+        f"before), {sum(r.status == 'failed' for r in results)} failed"
+        + (f", {len(config_errors)} config(s) invalid" if config_errors else "")
+        + (" (interrupted)" if interrupted else "") + f"; results in {out}")
+    return result
+
+
 def run_batch(configs, out, *, force: bool = False, report: bool = True,
               show_progress: bool | None = None, quiet: bool = False, log=None) -> BatchResult:
     """Run configs and their sweeps; see the module docstring for what is written.
@@ -577,73 +701,34 @@ def run_batch(configs, out, *, force: bool = False, report: bool = True,
     BatchResult
         ``exit_code``: 0 when every run finished, else the number of failed runs and invalid
         configs (at most 100), 130 when interrupted.
+
+    See Also
+    --------
+    nlosjax.config.cluster.run_batch_cluster : the same batch fanned out on Dask workers.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     started = _now()
-    bar_holder: list = []
-
-    def say(text):
-        if quiet:
-            return
-        if log is not None:
-            log(text)
-        elif bar_holder:
-            bar_holder[0].write(text, file=sys.stdout)
-        else:
-            print(text, flush=True)
-
-    loaded, config_errors = _load_all(list(configs), say)
-    runs = [r for _, rs in loaded for r in rs]
-    ctx = {"data": _Cache(1), "grids": _Cache(4), "truth": _Cache(2), "refs": _Cache(2),
-           "out": out, "environment": environment(),
-           "sha256": {lc.name: lc.sha256 for lc, _ in loaded}}
+    say = _Say(quiet, log)
+    loaded, config_errors, runs = _plan(configs, out, say)
+    ctx = _context(out, _hashes(loaded), environment())
     results: list[RunResult] = []
     interrupted = False
     bar = progress(total=len(runs), desc="nlosjax run", unit="run",
                    enabled=False if quiet else show_progress)
-    bar_holder.append(bar)
+    say.bar = bar
     try:
         for i, run in enumerate(runs):
             folder = run_folder(out, run)
             tag = f"[{i + 1}/{len(runs)}] {run.name}/{run.run_id}"
-            rr = RunResult(run.name, run.run_id, run.method.method, run.params, "ok", folder)
             if not force and is_finished(folder):
-                rr.status = "skipped"
-                results.append(rr)
+                results.append(_skip(run, folder))
                 say(f"{tag}: finished before, skipped")
                 bar.update()
                 continue
             bar.set_postfix_str(run.run_id[:40])
-            t0 = time.perf_counter()
-            _clean(folder)
-            ctx["started_run"] = _now()
-            try:
-                done = _execute(run, folder, ctx)
-                rr.elapsed_s = time.perf_counter() - t0
-                _write_json(folder / "result.json", {
-                    "status": "ok", "name": run.name, "run_id": run.run_id,
-                    "method": run.method.method, "label": run.method.name,
-                    "params": run.params, "files": done["files"], "elapsed_s": rr.elapsed_s,
-                    "finished": _now()})
-                rec = done["record"]
-                t = rec["timings"].get("time_warm_s", rec["timings"].get("time_total_s"))
-                err = rec["metrics"].get("depth_rmse", rec["metrics"].get("ref_volume_error"))
-                extra = "" if err is None else (
-                    f", depth RMSE {err * 1e3:.1f} mm" if "depth_rmse" in rec["metrics"]
-                    else f", ref. error {err:.3f}")
-                say(f"{tag}: ok in {rr.elapsed_s:.1f} s (reconstruction {t:.2f} s{extra})")
-            except _RunError as exc:
-                rr.status, rr.error = "failed", str(exc)
-                rr.elapsed_s = time.perf_counter() - t0
-                _write_json(folder / "result.json", {
-                    "status": "failed", "name": run.name, "run_id": run.run_id,
-                    "method": run.method.method, "label": run.method.name,
-                    "params": run.params, "stage": exc.stage,
-                    "error": f"{type(exc.exc).__name__}: {exc.exc}",
-                    "traceback": "".join(traceback.format_exception(exc.exc)),
-                    "elapsed_s": rr.elapsed_s, "finished": _now()})
-                say(f"{tag}: FAILED ({exc})")
+            rr, line = _attempt(run, folder, ctx)
+            say(f"{tag}: {line}")
             results.append(rr)
             bar.update()
     except KeyboardInterrupt:
@@ -651,29 +736,5 @@ def run_batch(configs, out, *, force: bool = False, report: bool = True,
         say("interrupted: finished runs are kept; run the same command again to go on")
     finally:
         bar.close()
-        bar_holder.clear()
-    result = BatchResult(out, results, config_errors, interrupted)
-    _write_json(out / "batch.json", {
-        "started": started, "finished": _now(), "interrupted": interrupted,
-        "configs": [{"name": lc.name, "source": None if lc.source is None else str(lc.source),
-                     "sha256": lc.sha256, "runs": len(rs)} for lc, rs in loaded],
-        "config_errors": [{"source": s, "error": e} for s, e in config_errors],
-        "runs": [{"name": r.name, "run_id": r.run_id, "method": r.method, "params": r.params,
-                  "status": r.status, "error": r.error,
-                  "folder": os.path.relpath(r.folder, out), "elapsed_s": r.elapsed_s}
-                 for r in results],
-        "counts": {s: sum(r.status == s for r in results) for s in ("ok", "skipped", "failed")},
-    })
-    if report and any(r.status in ("ok", "skipped") for r in results):
-        from .report import write_report
-
-        try:
-            result.report = write_report(out)
-        except Exception as exc:  # the report is a view of the results; they are safe
-            say(f"report failed: {type(exc).__name__}: {exc}")
-    n_ok = sum(r.status in ("ok", "skipped") for r in results)
-    say(f"{n_ok} of {len(runs)} runs finished ({sum(r.status == 'skipped' for r in results)} "
-        f"before), {sum(r.status == 'failed' for r in results)} failed"
-        + (f", {len(config_errors)} config(s) invalid" if config_errors else "")
-        + (" (interrupted)" if interrupted else "") + f"; results in {out}")
-    return result
+        say.bar = None
+    return _finish(out, started, loaded, config_errors, runs, results, interrupted, report, say)

@@ -3,7 +3,9 @@
 Registering imports nothing heavy (no JAX); the handlers import the batch machinery.
 
 Exit status of ``nlosjax run``: 0 when every run finished; otherwise the number of runs that
-failed plus the configs that did not validate (capped at 100); 130 when interrupted (Ctrl-C).
+failed plus the configs that did not validate (capped at 100); 130 when interrupted (Ctrl-C);
+1 when ``--cluster`` cannot be used (scheduler unreachable, output folder not shared), before
+anything ran.
 ``nlosjax config check`` exits with the number of configs that did not validate.
 """
 
@@ -72,8 +74,25 @@ def _run(args) -> int:
                          is_finished(run_folder(args.out, r)) else "would run")
                 print(f"{r.name}/{r.run_id}: {state}")
         return min(bad, 100)
-    result = run_batch(args.configs, args.out, force=args.force, report=not args.no_report,
-                       show_progress=False if args.no_progress else None, quiet=args.quiet)
+    common = {"force": args.force, "report": not args.no_report,
+              "show_progress": False if args.no_progress else None, "quiet": args.quiet}
+    if args.cluster is None:
+        if args.workers is not None:
+            print("nlosjax run: --workers needs --cluster local", file=sys.stderr)
+            return 1
+        return run_batch(args.configs, args.out, **common).exit_code
+    from .cluster import ClusterError, run_batch_cluster
+
+    if args.workers is not None and args.cluster != "local":
+        print("nlosjax run: --workers is for --cluster local (the workers of a running "
+              "scheduler are started with `dask worker`)", file=sys.stderr)
+        return 1
+    try:
+        result = run_batch_cluster(args.configs, args.out, address=args.cluster,
+                                   n_workers=args.workers, **common)
+    except ClusterError as exc:
+        print(f"nlosjax run: {exc}", file=sys.stderr)
+        return 1
     return result.exit_code
 
 
@@ -122,6 +141,17 @@ def register(subparsers) -> None:
                    help="list the runs and whether they would be skipped; run nothing")
     r.add_argument("--float64", action="store_true",
                    help="compute in double precision (same as JAX_ENABLE_X64=1)")
+    r.add_argument("--cluster", metavar="ADDRESS|local",
+                   help="run the runs as tasks on a Dask distributed cluster (needs "
+                        "'pip install nlosjax[cluster]'): the address of a running scheduler "
+                        "(tcp://HOST:8786, started with `dask scheduler`, workers with `dask "
+                        "worker tcp://HOST:8786 --nthreads 1`), or 'local' for a cluster of "
+                        "worker processes on this machine. OUT must be on a filesystem that "
+                        "every worker sees under the same path. Skipping finished runs, atomic "
+                        "files, batch.json, the report and the exit status are as without it; "
+                        "the runs of a worker that dies are rerun on other workers")
+    r.add_argument("--workers", type=int, metavar="N",
+                   help="worker processes of --cluster local (default: the cores available)")
     r.set_defaults(func=_run)
 
     p = subparsers.add_parser("report", help="table and plot of speed against error of a "

@@ -2,6 +2,8 @@
 
 The paper calibrates its kernel once per setup: PSFs at 3×3×3 points, aligned, and the first
 singular vector of their stack (the seed code's method, :func:`sampled_kernel`). The kernel
+of an infinite wall sampled continuously — Proposition 1, derived in :mod:`nlosjax.analytic` —
+needs no PSFs at all (:func:`analytic_kernel`). The kernel
 that is best *in the operator sense* — minimising ``Σ_j ‖AᵀA p_j − f ∗ (d·p_j)‖²`` over random
 sparse probe volumes — is fitted with optimistix (:func:`fitted_kernel`). Both are cached on
 disk keyed by the geometry.
@@ -21,12 +23,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _atomic
+from .analytic import analytic_kernel
 from .geometry import Scan, TimeAxis, VolumeGrid
 from .gram import GramOperator, depth_power, depth_weight, kernel_shape_for, psf
 from .operators import backproject_data, forward
 from .progress import progress
 
-__all__ = ["Kernel", "sampled_kernel", "fitted_kernel", "spatial_invariance", "cache_dir"]
+__all__ = ["Kernel", "sampled_kernel", "fitted_kernel", "analytic_kernel", "spatial_invariance",
+           "cache_dir"]
 
 _CACHE_VERSION = 1
 

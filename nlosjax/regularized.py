@@ -18,10 +18,17 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .deconv import _check_positive, gram_backprojection, gram_kernel, wiener, wiener_lambda
+from .deconv import (
+    _check_positive,
+    full_operators,
+    gram_backprojection,
+    gram_kernel,
+    pair_mesh,
+    wiener,
+    wiener_lambda,
+)
 from .geometry import Scan, TimeAxis, VolumeGrid
 from .gram import GramOperator
-from .operators import backproject_data, forward
 from .priors import make_prior
 from .reconstruction import register_method
 from .solvers import ADMM, FISTA, MLEM, LeastSquares, power_iteration, solve
@@ -37,14 +44,18 @@ class FullOperator(eqx.Module):
     grid: VolumeGrid
     interp: str = eqx.field(static=True, default="linear")
     pair_chunk: int | None = eqx.field(static=True, default=None)
+    mesh: object = eqx.field(static=True, default=None)  # pair-sharded on it when given
+    pair_axis: str | None = eqx.field(static=True, default=None)
 
     def __call__(self, x):
-        return forward(self.scan, self.time, self.grid, x, falloff=True, interp=self.interp,
-                       pair_chunk=self.pair_chunk)
+        fwd, _, extra = full_operators(self.mesh, self.pair_axis)
+        return fwd(self.scan, self.time, self.grid, x, falloff=True, interp=self.interp,
+                   pair_chunk=self.pair_chunk, **extra)
 
     def adjoint(self, y):
-        return backproject_data(self.scan, self.time, y, self.grid, falloff=True,
-                                interp=self.interp, pair_chunk=self.pair_chunk)
+        _, bp, extra = full_operators(self.mesh, self.pair_axis)
+        return bp(self.scan, self.time, y, self.grid, falloff=True, interp=self.interp,
+                  pair_chunk=self.pair_chunk, **extra)
 
 
 class _Scaled(eqx.Module):
@@ -201,7 +212,7 @@ def _full_fista(meas, grid, *, interp="linear", nonneg=True, l1=0.0, tv=0.0, tv_
                 tv_iterations=30, rtol=1e-4, max_steps=50, pair_chunk=None, timer=None):
     """The same priors on the full operator A (a forward model and a backprojection per step)."""
     prior = _prior(nonneg, l1, tv, tv_isotropic, tv_iterations)
-    A = FullOperator(meas.scan, meas.time, grid, interp, pair_chunk)
+    A = FullOperator(meas.scan, meas.time, grid, interp, pair_chunk, *pair_mesh(meas.data))
     solver = FISTA(rtol=_check_positive("rtol", rtol), max_steps=int(max_steps))
     x, sol = timer("solve", _solve_regularised, A, meas.data, prior, solver)
     return x, {"options": dict(falloff=True, interp=interp, nonneg=nonneg, l1=l1, tv=tv,
@@ -239,7 +250,7 @@ def _full_poisson(meas, grid, *, interp="linear", dark=None, l1=0.0, rtol=1e-4, 
     if float(l1) < 0:
         raise ValueError(f"l1: expected a non-negative weight, got {l1}")
     prior = make_prior(nonneg=True, l1=float(l1))
-    A = FullOperator(meas.scan, meas.time, grid, interp, pair_chunk)
+    A = FullOperator(meas.scan, meas.time, grid, interp, pair_chunk, *pair_mesh(meas.data))
     solver = MLEM(rtol=_check_positive("rtol", rtol), max_steps=int(max_steps))
 
     x, sol = timer("solve", _poisson_run, A, data, dark, prior, solver)

@@ -24,6 +24,7 @@ averages in depth).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -37,20 +38,18 @@ from ._lattice import (
     box_resample,
     lateral_resample,
     lattice_data,
+    lattice_grid,
     resolve_dtype,
 )
-from .lct import _confocal_input, _interp_and_grid
+from .lct import _confocal_input, _pair_sharded
 
 __all__ = ["fk"]
 
 
-@functools.partial(jax.jit, static_argnames=("shape", "n", "interp"))
-def _fk_core(psi, fx, fy, fs, fz, phase, shape, n, interp):
-    """Steps 1–3: ``|φ|²`` on the lattice, ``(N_x, N_y, M)``."""
-    P, Q, S = shape
-    n_x, n_y, m = n
-    buf = jnp.zeros(shape, psi.dtype).at[:n_x, :n_y, :m].set(psi)
-    spec = jnp.fft.rfftn(buf) * phase[None, None, :]  # (P, Q, S//2 + 1), f_s >= 0
+def _stolt(spec, fx, fy, fs, fz, interp):
+    """Step 2 per (f_x, f_y) column: the field read at ``f_s = √(f_x² + f_y² + f_z²)`` for every
+    output ``f_z``, times ``f_z / f_s``. ``spec`` is ``(len(fx), len(fy), len(fs))`` (any block
+    of the spectrum's columns, with their ``fx``, ``fy``); returns ``(…, …, len(fz))``."""
     f_src = jnp.sqrt(fx[:, None, None] ** 2 + fy[None, :, None] ** 2 + fz[None, None, :] ** 2)
     if interp == "linear":
         col = jax.vmap(jax.vmap(lambda q, c: jnp.interp(q, fs, c, left=0.0, right=0.0)))
@@ -61,10 +60,118 @@ def _fk_core(psi, fx, fy, fs, fz, phase, shape, n, interp):
         ok = k < fs.shape[0]
         stolt = jnp.where(ok, jnp.take_along_axis(spec, jnp.clip(k, 0, fs.shape[0] - 1),
                                                   axis=-1), 0.0)
-    stolt = stolt * (fz[None, None, :] / jnp.maximum(f_src, 1e-12))
+    return stolt * (fz[None, None, :] / jnp.maximum(f_src, 1e-12))
+
+
+@functools.partial(jax.jit, static_argnames=("shape", "n", "interp"))
+def _fk_core(psi, fx, fy, fs, fz, phase, shape, n, interp):
+    """Steps 1–3: ``|φ|²`` on the lattice, ``(N_x, N_y, M)``."""
+    n_x, n_y, m = n
+    buf = jnp.zeros(shape, psi.dtype).at[:n_x, :n_y, :m].set(psi)
+    spec = jnp.fft.rfftn(buf) * phase[None, None, :]  # (P, Q, S//2 + 1), f_s >= 0
+    stolt = _stolt(spec, fx, fy, fs, fz, interp)
     out = jnp.zeros(shape, spec.dtype).at[:, :, 1:1 + fz.shape[0]].set(stolt)
     vol = jnp.fft.ifftn(out)[:n_x, :n_y, :m]
     return jnp.abs(vol) ** 2
+
+
+@dataclasses.dataclass(frozen=True)
+class FKSetup:
+    """Everything an f-k run needs but the data (host side; shared by the single-device and
+    the sharded runs, :mod:`nlosjax.distributed.baselines`, and the memory planner)."""
+
+    lat: object
+    grid: VolumeGrid
+    dt: object
+    falloff: bool
+    interp: str
+    ds: float
+    n_pre: int  # zero samples put before the data (the wall at sample 0)
+    drop: int  # time bins dropped (wholly before the wall)
+    phi: float
+    shape: tuple  # padded (2N_x, 2N_y, 2M)
+    fx: np.ndarray
+    fy: np.ndarray
+    fs: np.ndarray
+    fz: np.ndarray
+    phase: np.ndarray
+
+    @property
+    def n(self):
+        """Unpadded ``(N_x, N_y, M)``."""
+        return (self.lat.shape[0], self.lat.shape[1], self.shape[2] // 2)
+
+    @property
+    def cdt(self):
+        return jnp.complex128 if self.dt == jnp.float64 else jnp.complex64
+
+    def arrays(self):
+        """The core's array arguments after ``psi``: ``fx, fy, fs, fz, phase``."""
+        dt = self.dt
+        return (jnp.asarray(self.fx, dt), jnp.asarray(self.fy, dt), jnp.asarray(self.fs, dt),
+                jnp.asarray(self.fz, dt), jnp.asarray(self.phase, self.cdt))
+
+    def psi(self, measurement):
+        """Step 0 per column: the amplitude ``√(i·t²)`` with the wall at sample 0,
+        ``(N_x, N_y, M)``."""
+        dt = self.dt
+        d = lattice_data(measurement, self.lat)[:, :, self.drop:].astype(dt)
+        m = self.n[2]
+        s_true = self.ds * np.arange(m) + self.phi
+        amp = jnp.sqrt(jnp.maximum(d, 0.0))
+        psi = jnp.concatenate([jnp.zeros(d.shape[:2] + (self.n_pre,), dt), amp], axis=-1)
+        if self.falloff:
+            psi = psi * jnp.asarray(np.maximum(s_true, 0.0), dt)[None, None, :]
+        return psi
+
+    def finish(self, vol, return_info):
+        """Depth samples onto the grid (and the info dict)."""
+        dt, grid, ds = self.dt, self.grid, self.ds
+        # depth samples z_w + k·ds as bins of width ds; voxel averages on the grid
+        src = self.lat.z_wall + ds * (np.arange(self.n[2] + 1) - 0.5)
+        z_edges = np.linspace(float(grid.lo[2]), float(grid.hi[2]), grid.shape[2] + 1)
+        h = float(z_edges[1] - z_edges[0])
+        vol = box_resample(vol * ds, jnp.asarray(src, dt), jnp.asarray(z_edges, dt)) / h
+        albedo = lateral_resample(vol, self.lat, grid)
+        if not return_info:
+            return albedo
+        info = {"padded_shape": self.shape, "depth_step_m": ds, "time_phase_m": float(self.phi),
+                "lattice_shape": self.lat.shape, "lattice_pitch_m": self.lat.pitch,
+                "fft_mb": float(np.prod(self.shape) * 2 * dt.itemsize / 2**20)}
+        return albedo, info
+
+
+def fk_setup(scan, time, lat, grid, *, falloff=True, interp="linear", dtype=None) -> FKSetup:
+    """Check the options and prepare an f-k run of a confocal lattice scan (no data needed)."""
+    if not isinstance(falloff, bool | np.bool_):
+        raise ValueError(f"falloff: expected True or False, got {falloff!r}")
+    if interp not in ("linear", "nearest"):
+        raise ValueError(f"interp: expected 'linear' or 'nearest', got {interp!r}")
+    if grid is None:
+        grid = lattice_grid(scan, time)
+    elif not isinstance(grid, VolumeGrid):
+        raise ValueError(f"grid: expected a nlosjax.VolumeGrid or None, got "
+                         f"{type(grid).__name__}")
+    dt = resolve_dtype(None, dtype)
+    t0, w, n_t = float(time.t0), float(time.bin_width), int(time.n_bins)
+    ds = w / 2
+    # sample k sits at half path s = (t0 + (k + 1/2) w) / 2; put the wall at sample 0
+    n_pre = int(round((t0 + w / 2) / w))
+    drop = max(-n_pre, 0)
+    if drop >= n_t:
+        raise ValueError("measurement.time: the whole time window lies before the wall")
+    n_pre = max(n_pre, 0)
+    phi = (t0 + (drop + 0.5) * w) / 2 - n_pre * ds  # |phi| <= ds/2
+    M = n_pre + n_t - drop
+    n_x, n_y = lat.shape
+    shape = (2 * n_x, 2 * n_y, 2 * M)
+    fx = np.fft.fftfreq(shape[0], lat.pitch[0])
+    fy = np.fft.fftfreq(shape[1], lat.pitch[1])
+    fs = np.fft.rfftfreq(shape[2], ds)
+    fz = fs[1:M]  # positive output frequencies below Nyquist
+    phase = np.exp(-2j * np.pi * fs * phi)
+    return FKSetup(lat, grid, dt, bool(falloff), interp, ds, n_pre, drop, phi, shape, fx, fy,
+                   fs, fz, phase)
 
 
 def fk(measurement: Measurement, grid: VolumeGrid | None = None, *, falloff: bool = True,
@@ -74,7 +181,9 @@ def fk(measurement: Measurement, grid: VolumeGrid | None = None, *, falloff: boo
     Parameters
     ----------
     measurement : Measurement
-        Confocal scan on a regular grid of a planar wall.
+        Confocal scan on a regular grid of a planar wall. With its data sharded over pairs
+        (:func:`nlosjax.distributed.shard_measurement`) the run is sharded on that mesh
+        (:func:`nlosjax.distributed.fk`).
     grid : VolumeGrid, optional
         Output voxels; the native lattice (:func:`nlosjax.baselines.lattice_grid`) when
         omitted.
@@ -99,50 +208,16 @@ def fk(measurement: Measurement, grid: VolumeGrid | None = None, *, falloff: boo
         If the scan is not confocal (without ``nmo``), not a regular grid, the wall is not
         planar, or an option is invalid.
     """
+    if _pair_sharded(measurement) is not None:
+        from ..distributed.baselines import fk as fk_sharded
+
+        return fk_sharded(measurement, grid, falloff=falloff, interp=interp, nmo=nmo,
+                          dtype=dtype, return_info=return_info)
     measurement, lat = _confocal_input(measurement, nmo)
-    if not isinstance(falloff, bool | np.bool_):
-        raise ValueError(f"falloff: expected True or False, got {falloff!r}")
-    grid = _interp_and_grid(measurement, interp, grid)
-    dt = resolve_dtype(measurement.data, dtype)
-    time = measurement.time
-    t0, w, n_t = float(time.t0), float(time.bin_width), int(time.n_bins)
-    ds = w / 2
-    # sample k sits at half path s = (t0 + (k + 1/2) w) / 2; put the wall at sample 0
-    n_pre = int(round((t0 + w / 2) / w))
-    drop = max(-n_pre, 0)
-    if drop >= n_t:
-        raise ValueError("measurement.time: the whole time window lies before the wall")
-    n_pre = max(n_pre, 0)
-    phi = (t0 + (drop + 0.5) * w) / 2 - n_pre * ds  # |phi| <= ds/2
-    d = lattice_data(measurement, lat)[:, :, drop:].astype(dt)
-    M = n_pre + n_t - drop
-    s_true = ds * np.arange(M) + phi
-    amp = jnp.sqrt(jnp.maximum(d, 0.0))
-    psi = jnp.concatenate([jnp.zeros(d.shape[:2] + (n_pre,), dt), amp], axis=-1)
-    if falloff:
-        psi = psi * jnp.asarray(np.maximum(s_true, 0.0), dt)[None, None, :]
-    n_x, n_y = lat.shape
-    shape = (2 * n_x, 2 * n_y, 2 * M)
-    fx = np.fft.fftfreq(shape[0], lat.pitch[0])
-    fy = np.fft.fftfreq(shape[1], lat.pitch[1])
-    fs = np.fft.rfftfreq(shape[2], ds)
-    fz = fs[1:M]  # positive output frequencies below Nyquist
-    phase = np.exp(-2j * np.pi * fs * phi)
-    cdt = jnp.complex128 if dt == jnp.float64 else jnp.complex64
-    vol = _fk_core(psi, jnp.asarray(fx, dt), jnp.asarray(fy, dt), jnp.asarray(fs, dt),
-                   jnp.asarray(fz, dt), jnp.asarray(phase, cdt), shape, (n_x, n_y, M), interp)
-    # depth samples z_w + k·ds as bins of width ds; voxel averages on the grid
-    src = lat.z_wall + ds * (np.arange(M + 1) - 0.5)
-    z_edges = np.linspace(float(grid.lo[2]), float(grid.hi[2]), grid.shape[2] + 1)
-    h = float(z_edges[1] - z_edges[0])
-    vol = box_resample(vol * ds, jnp.asarray(src, dt), jnp.asarray(z_edges, dt)) / h
-    albedo = lateral_resample(vol, lat, grid)
-    if not return_info:
-        return albedo
-    info = {"padded_shape": shape, "depth_step_m": ds, "time_phase_m": float(phi),
-            "lattice_shape": lat.shape, "lattice_pitch_m": lat.pitch,
-            "fft_mb": float(np.prod(shape) * 2 * dt.itemsize / 2**20)}
-    return albedo, info
+    st = fk_setup(measurement.scan, measurement.time, lat, grid, falloff=falloff,
+                  interp=interp, dtype=dtype)
+    vol = _fk_core(st.psi(measurement), *st.arrays(), st.shape, st.n, st.interp)
+    return st.finish(vol, return_info)
 
 
 @register_method("fk")

@@ -33,6 +33,7 @@ finer grid only interpolates (paper §4.3).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -71,18 +72,6 @@ def _check_falloff(falloff):
                          f"False ('none'), got {falloff!r}") from None
 
 
-def _interp_and_grid(measurement, interp, grid):
-    """Check ``interp``; the requested grid, or the scan's native lattice when ``None``."""
-    if interp not in ("linear", "nearest"):
-        raise ValueError(f"interp: expected 'linear' or 'nearest', got {interp!r}")
-    if grid is None:
-        return lattice_grid(measurement.scan, measurement.time)
-    if not isinstance(grid, VolumeGrid):
-        raise ValueError(f"grid: expected a nlosjax.VolumeGrid or None, got "
-                         f"{type(grid).__name__}")
-    return grid
-
-
 def _confocal_input(measurement, nmo, name="measurement"):
     if not isinstance(measurement, Measurement):
         raise ValueError(f"{name}: expected a nlosjax.Measurement, got "
@@ -111,22 +100,38 @@ def _psf_indices(lat: ConfocalLattice, dv: float, shape, interp):
     return np.minimum(n0, V - 2), w0, w1
 
 
-@functools.partial(jax.jit, static_argnames=("shape", "n", "power"))
-def _lct_core(d, src_edges, v_edges, n0, w0, w1, inv_snr, shape, n, power):
-    """Steps 1–3 on the lattice: returns ``R`` on the ``u`` bins, ``(N_x, N_y, n_v)``."""
-    P, Q, V = shape
-    n_x, n_y, n_v = n
+def _lct_input(d, src_edges, v_edges, power):
+    """Steps 1–2 per (x, y) column: ``t → v`` resampling and radiometric scaling, ``(…, n_v)``."""
     mass = box_resample(d, src_edges, v_edges)  # mass of every v bin
     dv = v_edges[1] - v_edges[0]
     vc = 0.5 * (v_edges[1:] + v_edges[:-1])
-    f = mass / dv * (vc**power)[None, None, :] if power else mass / dv
+    return mass / dv * (vc**power)[None, None, :] if power else mass / dv
+
+
+def _lct_psf(n0, w0, w1, n_v_padded):
+    """The (unnormalised) light-cone PSF on the rows of ``n0``: ``(rows, Q, n_v_padded)``; the
+    rows and columns are those of :func:`_psf_indices` (any block of its rows)."""
+    rows, q = n0.shape
+    ia = jnp.arange(rows)[:, None]
+    ib = jnp.arange(q)[None, :]
+    psf = jnp.zeros((rows, q, n_v_padded), w0.dtype)
+    return psf.at[ia, ib, n0].add(w0).at[ia, ib, n0 + 1].add(w1)
+
+
+def _wiener_filter(fpsf, inv_snr):
+    """Step 3's filter ``conj(F)/(|F|² + 1/snr)`` (elementwise: any block of the spectrum)."""
+    return jnp.conj(fpsf) / (jnp.abs(fpsf) ** 2 + inv_snr)
+
+
+@functools.partial(jax.jit, static_argnames=("shape", "n", "power"))
+def _lct_core(d, src_edges, v_edges, n0, w0, w1, inv_snr, shape, n, power):
+    """Steps 1–3 on the lattice: returns ``R`` on the ``u`` bins, ``(N_x, N_y, n_v)``."""
+    n_x, n_y, n_v = n
+    f = _lct_input(d, src_edges, v_edges, power)
     buf = jnp.zeros(shape, d.dtype).at[:n_x, :n_y, :n_v].set(f)
-    ia = jnp.arange(P)[:, None]
-    ib = jnp.arange(Q)[None, :]
-    psf = jnp.zeros(shape, d.dtype).at[ia, ib, n0].add(w0).at[ia, ib, n0 + 1].add(w1)
+    psf = _lct_psf(n0, w0, w1, shape[2])
     psf = psf / jnp.linalg.norm(psf)
-    fpsf = jnp.fft.rfftn(psf)
-    inv = jnp.conj(fpsf) / (jnp.abs(fpsf) ** 2 + inv_snr)
+    inv = _wiener_filter(jnp.fft.rfftn(psf), inv_snr)
     vol = jnp.fft.irfftn(jnp.fft.rfftn(buf) * inv, s=shape)[:n_x, :n_y, :n_v]
     return jnp.maximum(vol, 0.0)
 
@@ -150,6 +155,98 @@ def _v_ladder(lat, time, grid, n_v):
     return np.linspace(v0, v1, n_v + 1), u_edges
 
 
+@dataclasses.dataclass(frozen=True)
+class LCTSetup:
+    """Everything an LCT run needs but the data (host side; shared by the single-device and
+    the sharded runs, :mod:`nlosjax.distributed.baselines`, and the memory planner)."""
+
+    lat: ConfocalLattice
+    grid: VolumeGrid
+    dt: object
+    power: int
+    snr: float
+    v_edges: np.ndarray
+    u_edges: np.ndarray
+    k0: int  # first time bin kept (bins wholly before the wall carry no signal)
+    src: np.ndarray
+    shape: tuple  # padded (2N_x, 2N_y, 2n_v)
+    n0: np.ndarray
+    w0: np.ndarray
+    w1: np.ndarray
+
+    @property
+    def n(self):
+        """Unpadded ``(N_x, N_y, n_v)``."""
+        return (self.lat.shape[0], self.lat.shape[1], len(self.v_edges) - 1)
+
+    def arrays(self):
+        """The core's array arguments after the data: ``src, v_edges, n0, w0, w1, 1/snr``."""
+        dt = self.dt
+        return (jnp.asarray(self.src, dt), jnp.asarray(self.v_edges, dt),
+                jnp.asarray(self.n0, jnp.int32), jnp.asarray(self.w0, dt),
+                jnp.asarray(self.w1, dt), jnp.asarray(1.0 / self.snr, dt))
+
+    def data(self, measurement):
+        """The transients on the lattice, bins ``k0 ..``: ``(N_x, N_y, n_t − k0)``."""
+        return lattice_data(measurement, self.lat)[:, :, self.k0:].astype(self.dt)
+
+    def finish(self, R, return_info):
+        """Step 4: back to z, onto the grid (and the info dict)."""
+        dt, grid, v_edges = self.dt, self.grid, self.v_edges
+        dv = float(v_edges[1] - v_edges[0])
+        # back to z: mean of rho over each voxel = (integral of R over its u-interval) / h
+        h = float(grid.hi[2] - grid.lo[2]) / grid.shape[2]
+        vol = box_resample(R * dv, jnp.asarray(v_edges, dt), jnp.asarray(self.u_edges, dt)) / h
+        albedo = lateral_resample(vol, self.lat, grid)
+        if not return_info:
+            return albedo
+        shape = self.shape
+        info = {"n_v": self.n[2], "v_range_m2": (float(v_edges[0]), float(v_edges[-1])),
+                "padded_shape": shape, "lattice_shape": self.lat.shape,
+                "lattice_pitch_m": self.lat.pitch,
+                "fft_mb": float(np.prod(shape[:2]) * (shape[2] // 2 + 1) * 2 * dt.itemsize
+                                / 2**20)}
+        return albedo, info
+
+
+def lct_setup(scan, time, lat, grid, *, snr=0.1, falloff=True, interp="linear", n_v=None,
+              dtype=None) -> LCTSetup:
+    """Check the options and prepare an LCT run of a confocal lattice scan (no data needed)."""
+    power = _check_falloff(falloff)
+    snr = float(snr)
+    if not (math.isfinite(snr) and snr > 0):
+        raise ValueError(f"snr: expected a positive number, got {snr}")
+    if interp not in ("linear", "nearest"):
+        raise ValueError(f"interp: expected 'linear' or 'nearest', got {interp!r}")
+    if grid is None:
+        grid = lattice_grid(scan, time)
+    elif not isinstance(grid, VolumeGrid):
+        raise ValueError(f"grid: expected a nlosjax.VolumeGrid or None, got "
+                         f"{type(grid).__name__}")
+    dt = resolve_dtype(None, dtype)
+    v_edges, u_edges = _v_ladder(lat, time, grid, n_v)
+    n_v = len(v_edges) - 1
+    dv = float(v_edges[1] - v_edges[0])
+    # source bins in v (bins wholly before the wall carry no signal and are dropped)
+    t0, w, n_t = float(time.t0), float(time.bin_width), int(time.n_bins)
+    p_edges = t0 + w * np.arange(n_t + 1)
+    k0 = int(np.searchsorted(p_edges, 0.0, side="right")) - 1
+    k0 = max(k0, 0)
+    src = (np.maximum(p_edges[k0:], 0.0) / 2) ** 2
+    n_x, n_y = lat.shape
+    shape = (2 * n_x, 2 * n_y, 2 * n_v)
+    n0, w0, w1 = _psf_indices(lat, dv, shape, interp)
+    return LCTSetup(lat, grid, dt, power, snr, v_edges, u_edges, k0, src, shape, n0, w0, w1)
+
+
+def _pair_sharded(measurement):
+    """``(mesh, axis)`` when the measurement's data is sharded over pairs (then LCT and f-k
+    run sharded, :mod:`nlosjax.distributed.baselines`), else ``None``."""
+    from ..distributed.operators import data_pair_axis
+
+    return data_pair_axis(getattr(measurement, "data", None))
+
+
 def lct(measurement: Measurement, grid: VolumeGrid | None = None, *, snr: float = 0.1,
         falloff=True, interp: str = "linear", n_v: int | None = None, nmo: bool = False,
         dtype=None, return_info: bool = False):
@@ -159,6 +256,8 @@ def lct(measurement: Measurement, grid: VolumeGrid | None = None, *, snr: float 
     ----------
     measurement : Measurement
         Confocal scan on a regular grid of a planar wall (``scan.grid_shape = (n_x, n_y)``).
+        With its data sharded over pairs (:func:`nlosjax.distributed.shard_measurement`) the
+        run is sharded on that mesh (:func:`nlosjax.distributed.lct`).
     grid : VolumeGrid, optional
         Output voxels; the LCT's native lattice (:func:`nlosjax.baselines.lattice_grid`: voxels
         at the scan points, depth ``w/2``) when omitted.
@@ -192,40 +291,16 @@ def lct(measurement: Measurement, grid: VolumeGrid | None = None, *, snr: float 
         If the scan is not confocal (without ``nmo``), not a regular grid, or the wall is not
         planar; if an option is invalid.
     """
+    if _pair_sharded(measurement) is not None:
+        from ..distributed.baselines import lct as lct_sharded
+
+        return lct_sharded(measurement, grid, snr=snr, falloff=falloff, interp=interp,
+                           n_v=n_v, nmo=nmo, dtype=dtype, return_info=return_info)
     measurement, lat = _confocal_input(measurement, nmo)
-    power = _check_falloff(falloff)
-    snr = float(snr)
-    if not (math.isfinite(snr) and snr > 0):
-        raise ValueError(f"snr: expected a positive number, got {snr}")
-    grid = _interp_and_grid(measurement, interp, grid)
-    dt = resolve_dtype(measurement.data, dtype)
-    time = measurement.time
-    v_edges, u_edges = _v_ladder(lat, time, grid, n_v)
-    n_v = len(v_edges) - 1
-    dv = float(v_edges[1] - v_edges[0])
-    # source bins in v (bins wholly before the wall carry no signal and are dropped)
-    t0, w, n_t = float(time.t0), float(time.bin_width), int(time.n_bins)
-    p_edges = t0 + w * np.arange(n_t + 1)
-    k0 = int(np.searchsorted(p_edges, 0.0, side="right")) - 1
-    k0 = max(k0, 0)
-    src = (np.maximum(p_edges[k0:], 0.0) / 2) ** 2
-    n_x, n_y = lat.shape
-    shape = (2 * n_x, 2 * n_y, 2 * n_v)
-    n0, w0, w1 = _psf_indices(lat, dv, shape, interp)
-    d = lattice_data(measurement, lat)[:, :, k0:].astype(dt)
-    R = _lct_core(d, jnp.asarray(src, dt), jnp.asarray(v_edges, dt),
-                  jnp.asarray(n0, jnp.int32), jnp.asarray(w0, dt), jnp.asarray(w1, dt),
-                  jnp.asarray(1.0 / snr, dt), shape, (n_x, n_y, n_v), power)
-    # back to z: mean of rho over each voxel = (integral of R over its u-interval) / h
-    h = float(grid.hi[2] - grid.lo[2]) / grid.shape[2]
-    vol = box_resample(R * dv, jnp.asarray(v_edges, dt), jnp.asarray(u_edges, dt)) / h
-    albedo = lateral_resample(vol, lat, grid)
-    if not return_info:
-        return albedo
-    info = {"n_v": n_v, "v_range_m2": (float(v_edges[0]), float(v_edges[-1])),
-            "padded_shape": shape, "lattice_shape": lat.shape, "lattice_pitch_m": lat.pitch,
-            "fft_mb": float(np.prod(shape[:2]) * (shape[2] // 2 + 1) * 2 * dt.itemsize / 2**20)}
-    return albedo, info
+    st = lct_setup(measurement.scan, measurement.time, lat, grid, snr=snr, falloff=falloff,
+                   interp=interp, n_v=n_v, dtype=dtype)
+    R = _lct_core(st.data(measurement), *st.arrays(), st.shape, st.n, st.power)
+    return st.finish(R, return_info)
 
 
 @register_method("lct")

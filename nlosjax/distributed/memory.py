@@ -12,6 +12,7 @@ a remedy that does fit (a ``voxel_chunk``, a sharding, or a number of devices).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import re
 
@@ -26,7 +27,9 @@ from ..geometry import Scan, TimeAxis, VolumeGrid
 from . import operators as D
 
 __all__ = ["MemoryPlan", "MemoryPlanError", "device_memory_limit", "plan_backproject",
-           "plan_forward", "plan_gram", "format_bytes", "parse_bytes"]
+           "plan_forward", "plan_gram", "plan_lct", "plan_fk", "padded_array_bytes",
+           "compile_grid_method",
+           "format_bytes", "parse_bytes"]
 
 _UNITS = {"": 1, "b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**12,
           "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40}
@@ -328,3 +331,132 @@ def plan_gram(vol_shape, kernel_shape, *, solver=None, mesh: Mesh | None = None,
             else None
         plan = dataclasses.replace(plan, suggestion=sugg)
     return plan
+
+
+# ---------------------------------------------------------------------------------------------
+# LCT and f-k: the padded 2N x 2N x 2T grids
+# ---------------------------------------------------------------------------------------------
+def _grid_setup(method, scan, time, grid, dtype, options):
+    import importlib
+
+    from ..baselines._lattice import confocal_lattice
+
+    lat = confocal_lattice(scan, "scan")
+    if method == "lct":
+        mod = importlib.import_module("nlosjax.baselines.lct")
+        return mod.lct_setup(scan, time, lat, grid, dtype=dtype, **options)
+    mod = importlib.import_module("nlosjax.baselines.fk")
+    return mod.fk_setup(scan, time, lat, grid, dtype=dtype, **options)
+
+
+def padded_array_bytes(method: str, scan: Scan, time: TimeAxis, grid: VolumeGrid | None = None,
+                       *, dtype=jnp.float32, **options) -> dict:
+    """Sizes of the padded arrays of an LCT / f-k run (no compilation): ``padded_shape``,
+    ``real_bytes`` (one real array of that shape), ``complex_bytes`` (its largest complex
+    array: LCT's half spectrum ``(P, Q, V/2 + 1)``, f-k's full ``(P, Q, S)`` output
+    spectrum); ``options`` as the method (``n_v``, ``interp``, ...)."""
+    if method not in ("lct", "fk"):
+        raise ValueError(f"method: expected 'lct' or 'fk', got {method!r}")
+    st = _grid_setup(method, scan, time, grid, dtype, options)
+    p, q, v = st.shape
+    item = jnp.dtype(st.dt).itemsize
+    cplx = p * q * (v // 2 + 1 if method == "lct" else v) * 2 * item
+    return {"padded_shape": st.shape, "real_bytes": p * q * v * item, "complex_bytes": cplx}
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled_grid_core(method, statics, mesh, axis, args):
+    """The compiled LCT / f-k core (single-device with ``mesh=None``) on abstract ``args``
+    (cached: a refusal's search and repeated plans compile each layout once)."""
+    import importlib
+
+    from . import baselines as DB
+
+    if mesh is None:
+        single = importlib.import_module(f"nlosjax.baselines.{method}")
+        core = single._lct_core if method == "lct" else single._fk_core
+        return core.lower(*args, *statics).compile()
+    core = DB.lct_sharded_core if method == "lct" else DB.fk_sharded_core
+    return core.lower(*args, *statics, mesh, axis).compile()
+
+
+def compile_grid_method(method, st, mesh=None, axis=None):
+    """Compiled program of an LCT / f-k setup (``lct_setup`` / ``fk_setup``): the
+    single-device core, or the sharded one over ``axis`` of ``mesh``; its data abstract and
+    x-sharded as a pair-sharded measurement gives it (nothing is allocated)."""
+    from . import baselines as DB
+
+    statics = (st.shape, st.n, st.power if method == "lct" else st.interp)
+    return _compiled_grid_core(method, statics, mesh, axis, DB.abstract_args(st, mesh, axis))
+
+
+def _plan_grid_method(method, scan, time, grid, *, mesh, axis, dtype, limit, suggest, options):
+    if not isinstance(scan, Scan) or not isinstance(time, TimeAxis):
+        raise ValueError("scan, time: expected a nlosjax Scan and TimeAxis")
+    dtype = jnp.dtype(dtype)
+    limit = device_memory_limit() if limit is None else parse_bytes(limit)
+    st = _grid_setup(method, scan, time, grid, dtype, options)
+    sizes = padded_array_bytes(method, scan, time, grid, dtype=dtype, **options)
+
+    def one(m, ax):
+        peak, a, o, t = _measure(compile_grid_method(method, st, m, ax))
+        n = 1 if m is None else m.shape[ax]
+        where = "one device" if m is None else f"{n} devices (x over {ax!r})"
+        per = format_bytes(sizes["complex_bytes"])
+        each = "" if n == 1 else f", {format_bytes(sizes['complex_bytes'] / n)} each"
+        what = (f"{method} {st.n[0]}x{st.n[1]} scan x {time.n_bins} bins, padded grid "
+                f"{st.shape} {dtype.name}: {per} per complex array{each}; {where}")
+        return MemoryPlan(what, peak, a, o, t, limit, n)
+
+    if mesh is not None:
+        D._check_axis(mesh, axis, "axis")
+        axis = mesh.axis_names[0] if axis is None else axis
+    plan = one(mesh, axis)
+    if plan.fits or not suggest:
+        return plan
+    # the padded grids split ~1/n over devices: estimate, then verify what is available
+    n_now = 1 if mesh is None else mesh.shape[axis]
+    need = max(n_now + 1, int(np.ceil(plan.peak_bytes * n_now / plan.limit_bytes)))
+    n_all = len(jax.devices())
+    for k in range(need, n_all + 1):
+        p = one(D.make_mesh(k), D.DEFAULT_AXIS)
+        if p.fits:
+            return dataclasses.replace(plan, suggestion=(
+                f"nlosjax.distributed.{method} with mesh=make_mesh({k}) "
+                f"({format_bytes(p.peak_bytes)} per device)"))
+    return dataclasses.replace(plan, suggestion=(
+        f"nlosjax.distributed.{method} on at least {max(need, n_all + 1)} devices "
+        "(estimate: the padded grids split over x)"))
+
+
+def plan_lct(scan: Scan, time: TimeAxis, grid: VolumeGrid | None = None, *,
+             mesh: Mesh | None = None, axis: str | None = None, dtype=jnp.float32, limit=None,
+             suggest: bool = True, **options) -> MemoryPlan:
+    """Per-device memory of :func:`nlosjax.baselines.lct` (``mesh=None``) or of
+    :func:`nlosjax.distributed.lct` on ``axis`` of ``mesh`` (its padded ``2N_x × 2N_y × 2n_v``
+    grids are the bulk). The report names the size of one padded complex array and its
+    per-device share; a plan that does not fit suggests a number of devices that does (verified
+    when that many are visible, else an estimate). ``options``: the method's ``snr``,
+    ``falloff``, ``interp``, ``n_v``. Call ``.check()`` to refuse a run that does not fit.
+
+    Parameters
+    ----------
+    scan, time, grid
+        The confocal lattice scan, its time axis, the output grid (default: the lattice's).
+    mesh, axis
+        As :func:`nlosjax.distributed.lct`; ``None``: the single-device program.
+    dtype, limit, suggest
+        As :func:`plan_backproject`.
+    """
+    return _plan_grid_method("lct", scan, time, grid, mesh=mesh, axis=axis, dtype=dtype,
+                             limit=limit, suggest=suggest, options=options)
+
+
+def plan_fk(scan: Scan, time: TimeAxis, grid: VolumeGrid | None = None, *,
+            mesh: Mesh | None = None, axis: str | None = None, dtype=jnp.float32, limit=None,
+            suggest: bool = True, **options) -> MemoryPlan:
+    """As :func:`plan_lct`, for f-k migration (``options``: ``falloff``, ``interp``); e.g. a
+    512² scan of 512 bins needs complex arrays of ``(1024, 1024, 1024)``: 8 GiB in
+    complex64."""
+    return _plan_grid_method("fk", scan, time, grid, mesh=mesh, axis=axis, dtype=dtype,
+                             limit=limit, suggest=suggest, options=options)

@@ -1,7 +1,8 @@
 """Least-squares reconstruction without priors (paper P1, P2).
 
 * ``gram-wiener``: one backprojection, then a Fourier-domain Wiener deconvolution with the Gram
-  kernel (``λ = 1/snr`` relative to ``max |f̂|²``);
+  kernel (``λ`` by GCV or ``1/snr`` relative to ``max |f̂|²``; the backprojection continued
+  past the volume's faces by edge replication with a smooth taper, ``boundary=``);
 * ``gram-cg``: one backprojection, then the least-squares solve of P2, ``argmin ‖ρ_bp − Gρ‖``
   — every iteration one FFT pair each way, no backprojection;
 * ``full-cg``: the least-squares solve of P1, ``argmin ‖i − Aρ‖``, one forward model and one
@@ -22,8 +23,8 @@ import jax
 import jax.numpy as jnp
 
 from .geometry import VolumeGrid
-from .gram import GramOperator
-from .kernels import Kernel, fitted_kernel, sampled_kernel
+from .gram import BOUNDARIES, GramOperator
+from .kernels import Kernel, analytic_kernel, fitted_kernel, sampled_kernel
 from .linsolve import cg_normal, lsmr
 from .measurement import Measurement
 from .operators import backproject, backproject_data, forward
@@ -39,24 +40,29 @@ def _info(d):
 
 def gram_kernel(meas: Measurement, grid: VolumeGrid, kernel, *, falloff, interp,
                 kernel_options=None, pair_chunk=None) -> Kernel:
-    """Resolve ``kernel`` ("sampled", "fitted" or a :class:`Kernel`) for this geometry."""
+    """Resolve ``kernel`` ("sampled", "fitted", "analytic" or a :class:`Kernel`) for this
+    geometry."""
     if isinstance(kernel, Kernel):
         return kernel
     opts = dict(kernel_options or {})
     if kernel == "sampled":
         return sampled_kernel(meas.scan, meas.time, grid, falloff=falloff, interp=interp,
                               pair_chunk=pair_chunk, **opts)
+    if kernel == "analytic":
+        return analytic_kernel(meas.scan, meas.time, grid, falloff=falloff, interp=interp,
+                               **opts)
     if kernel == "fitted":
         return fitted_kernel(meas.scan, meas.time, grid, falloff=falloff, interp=interp,
                              pair_chunk=pair_chunk, **opts)
-    raise ValueError(f"kernel: expected 'sampled', 'fitted' or a nlosjax.kernels.Kernel, got "
+    raise ValueError(f"kernel: expected 'sampled', 'fitted', 'analytic' or a "
+                     f"nlosjax.kernels.Kernel, got "
                      f"{kernel!r}")
 
 
-@jax.jit
-def wiener(G: GramOperator, b, lam):
+@functools.partial(jax.jit, static_argnames=("boundary", "taper"))
+def wiener(G: GramOperator, b, lam, boundary="zero", taper=0.5):
     """Jitted :meth:`GramOperator.wiener`."""
-    return G.wiener(b, lam)
+    return G.wiener(b, lam, boundary=boundary, taper=taper)
 
 
 SOLVERS = ("lsmr", "cg")
@@ -75,10 +81,32 @@ def gram_cg(G: GramOperator, b, rtol, max_steps, x0=None, solver="lsmr"):
                      preconditioner=G.precondition)
 
 
-@functools.partial(jax.jit, static_argnames=("interp", "max_steps", "pair_chunk", "solver"))
-def _full_run(scan, time, grid, data, x0, rtol, *, interp, max_steps, pair_chunk, solver):
+def pair_mesh(data):
+    """``(mesh, pair_axis)`` when ``data`` is sharded over pairs (the full-operator solves then
+    run on :mod:`nlosjax.distributed`'s pair-sharded operators), else ``(None, None)``."""
+    from .distributed.operators import data_pair_axis  # inside: no import cycle
+
+    found = data_pair_axis(data)
+    return (None, None) if found is None else found
+
+
+def full_operators(mesh=None, pair_axis=None):
+    """``(forward, backproject_data, extra options)``: the single-device operators, or the
+    pair-sharded ones on ``mesh`` (same arithmetic, results equal to rounding)."""
+    if mesh is None:
+        return forward, backproject_data, {}
+    from .distributed import operators as D
+
+    return D.forward, D.backproject_data, {"mesh": mesh, "pair_axis": pair_axis}
+
+
+@functools.partial(jax.jit, static_argnames=("interp", "max_steps", "pair_chunk", "solver",
+                                             "mesh", "pair_axis"))
+def _full_run(scan, time, grid, data, x0, rtol, *, interp, max_steps, pair_chunk, solver,
+              mesh=None, pair_axis=None):
     # module level, geometry as arguments: repeated calls reuse the compiled solve
-    opts = dict(falloff=True, interp=interp, pair_chunk=pair_chunk)
+    forward, backproject_data, extra = full_operators(mesh, pair_axis)
+    opts = dict(falloff=True, interp=interp, pair_chunk=pair_chunk, **extra)
     x_like = jnp.zeros(grid.shape, data.dtype)
 
     def A(x):
@@ -99,10 +127,13 @@ def full_cg(meas: Measurement, grid: VolumeGrid, *, interp="linear", rtol=1e-4, 
     """Least squares ``argmin ‖i − A ρ‖`` (problem P1, falloff on); returns ``(ρ, info)``.
 
     A forward model and a backprojection every iteration; ``solver`` as :func:`gram_cg`
-    (``"cg"``: plain CG on ``AᵀA ρ = Aᵀi``).
+    (``"cg"``: plain CG on ``AᵀA ρ = Aᵀi``). With ``meas.data`` sharded over pairs
+    (:func:`nlosjax.distributed.shard_measurement`) both operators run pair-sharded on its mesh.
     """
+    mesh, pair_axis = pair_mesh(meas.data)
     return _full_run(meas.scan, meas.time, grid, meas.data, x0, rtol, interp=interp,
-                     max_steps=int(max_steps), pair_chunk=pair_chunk, solver=solver)
+                     max_steps=int(max_steps), pair_chunk=pair_chunk, solver=solver, mesh=mesh,
+                     pair_axis=pair_axis)
 
 
 def _check_solver(solver):
@@ -162,14 +193,32 @@ def _check_positive(name, v):
 
 @register_method("gram-wiener")
 def _gram_wiener(meas, grid, *, falloff=False, interp="linear", kernel="sampled", snr="gcv",
-                 fast_bp="auto", kernel_options=None, pair_chunk=None, timer=None):
+                 boundary="edge", taper=0.5, fast_bp="auto", kernel_options=None,
+                 pair_chunk=None, timer=None):
     """One backprojection and a Wiener deconvolution with the Gram kernel.
 
     ``snr``: a number (``λ = 1/snr`` relative to ``max|f̂|²``) or ``"gcv"`` (default): ``λ``
     chosen by generalised cross-validation on the backprojection, no ground truth needed
     (:func:`nlosjax.tuning.choose_wiener_lambda`; a fixed default of 100 left the demo's and
     the real captures' reconstructions featureless).
+
+    ``boundary``: how the backprojection continues past the volume's faces on the padded FFT
+    grid (:meth:`nlosjax.gram.GramOperator.extend`). ``"edge"`` (default): the face values
+    replicated and tapered to zero by a raised cosine over ``taper`` × half the pad;
+    ``"reflect"``: mirrored, same taper; ``"zero"``: zero padding (the exact circulant
+    solve of the zero-padded problem, the behaviour before issue 5). Zero padding asserts that
+    the Gram image vanishes outside the volume, which it does not: the inverse then rings at
+    the faces, and on the MIP these rings beat the object. On the scenes of
+    ``benchmarks/bench_gram.py`` "edge" lowered the mean MIP depth error of the bunny from
+    38.4 to 14.7 mm (confocal 64²) and from 76.2 to 11.1 mm (5D 16²×16²), of the 5D S from
+    11.0 to 4.7 mm, and left no S case worse. The GCV ``λ`` is chosen on the zero-padded
+    backprojection either way.
     """
+    if boundary not in BOUNDARIES:
+        raise ValueError(f"boundary: expected one of {BOUNDARIES}, got {boundary!r}")
+    taper = _check_positive("taper", taper)
+    if taper > 1:
+        raise ValueError(f"taper: expected a fraction in (0, 1], got {taper}")
     bp, path = gram_backprojection(meas, grid, falloff=falloff, interp=interp,
                                    pair_chunk=pair_chunk, fast=fast_bp, timer=timer)
     k = timer("kernel", gram_kernel, meas, grid, kernel, falloff=falloff, interp=interp,
@@ -177,9 +226,10 @@ def _gram_wiener(meas, grid, *, falloff=False, interp="linear", kernel="sampled"
     G = k.operator(grid, dtype=bp.dtype)
     b = bp.astype(G.kernel_hat.real.dtype)
     lam = wiener_lambda(G, b, snr, timer)
-    rho = timer("deconvolution", wiener, G, b, lam)
+    rho = timer("deconvolution", wiener, G, b, lam, boundary, taper)
     return rho, {"options": dict(falloff=falloff, interp=interp, kernel=k.method, snr=snr,
-                                 fast_bp=fast_bp), "backprojection": path, "lambda": lam,
+                                 boundary=boundary, taper=taper, fast_bp=fast_bp),
+                 "backprojection": path, "lambda": lam,
                  "kernel_info": {kk: v for kk, v in k.info.items() if not isinstance(v, list)}}
 
 

@@ -8,7 +8,8 @@ Gram ``(A>0)ᵀA``, the paper's choice in its experiments).
   grid of ``(2n_x − 1, 2n_y − 1, n_z)`` voxels centred on ``x``.
 * :class:`GramOperator` is the zero-padded (linear, not wrap-around) convolution via ``rfftn``
   with the kernel's transform cached, with its exact adjoint and an exact Fourier-domain
-  Tikhonov/Wiener solve on the padded (circulant) grid.
+  Tikhonov/Wiener solve on the padded (circulant) grid, its right-hand side zero-padded or
+  extended past the volume's faces (:meth:`GramOperator.extend`).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from .geometry import Scan, TimeAxis, VolumeGrid
 from .operators import backproject_data, forward
 
 __all__ = ["depth_power", "depth_weight", "kernel_shape_for", "psf", "GramOperator",
-           "fast_len"]
+           "fast_len", "BOUNDARIES"]
 
 
 def depth_power(scan: Scan, falloff: bool) -> int:
@@ -151,6 +152,19 @@ def psf(scan: Scan, time: TimeAxis, grid: VolumeGrid, point, *, falloff: bool = 
     return out
 
 
+BOUNDARIES = ("zero", "edge", "reflect")
+
+
+def _taper_window(f: int, o: int, n: int, width: float) -> np.ndarray:
+    """Length-``f`` periodic window: 1 on ``[o, o + n)``, a raised cosine to 0 over ``width``
+    samples beyond either end (distance to the nearer end, measured around the circle)."""
+    i = np.arange(f)
+    inside = (i >= o) & (i < o + n)
+    dist = np.minimum((i - (o + n - 1)) % f, (o - i) % f).astype(np.float64)
+    ramp = 0.5 * (1.0 + np.cos(np.pi * np.clip(dist / max(float(width), 1.0), 0.0, 1.0)))
+    return np.where(inside, 1.0, ramp)
+
+
 class GramOperator(eqx.Module):
     """``G ρ = f ∗ (d(z)·ρ)``: linear 3-D convolution on the volume, via cached ``rfftn``.
 
@@ -245,17 +259,49 @@ class GramOperator(eqx.Module):
         """``GᵀG ρ``."""
         return self.adjoint(self(rho))
 
-    def wiener(self, b, lam):
+    def extend(self, b, boundary: str = "edge", taper: float = 0.5):
+        """``b`` placed at the crop offset of the padded grid, extended past its faces.
+
+        ``boundary="zero"``: zero padding (:meth:`_embed`). ``"edge"``/``"reflect"``: the pad
+        is filled by replicating the face values (``"edge"``) or by mirroring (``"reflect"``),
+        then multiplied by a raised-cosine taper that is 1 on the volume and falls to 0 over
+        ``taper`` × half the pad beyond each face (the rest of the pad, where the periodic
+        grid wraps, stays 0). So the circulant grid sees no jump at the volume's faces.
+        """
+        if boundary == "zero":
+            return self._embed(b)
+        if boundary not in BOUNDARIES:
+            raise ValueError(f"boundary: expected one of {BOUNDARIES}, got {boundary!r}")
+        taper = float(taper)
+        if not 0.0 < taper <= 1.0:
+            raise ValueError(f"taper: expected a fraction in (0, 1], got {taper}")
+        o, n, f = self._offset, self.vol_shape, self.fft_shape
+        out = jnp.pad(b, [(o[i], f[i] - o[i] - n[i]) for i in range(3)], mode=boundary)
+        for a in range(3):
+            shape = [1, 1, 1]
+            shape[a] = f[a]
+            w = _taper_window(f[a], o[a], n[a], taper * (f[a] - n[a]) / 2)
+            out = out * jnp.asarray(w, b.dtype).reshape(shape)
+        return out
+
+    def wiener(self, b, lam, boundary: str = "zero", taper: float = 0.5):
         """Fourier-domain Tikhonov/Wiener solve of ``G ρ = b`` on the padded (circulant) grid.
 
         ``u = argmin ‖C u − b̃‖² + λ‖u‖²`` exactly for the circulant extension ``C`` of the
-        convolution (``b̃`` = ``b`` embedded at the crop offset), ``ρ = u / d``; ``λ`` is
-        relative to ``max |f̂|²``. Where ``d`` underflows ``ρ`` is set to 0, never Inf/NaN.
+        convolution, ``ρ = u / d``; ``λ`` is relative to ``max |f̂|²``. Where ``d`` underflows
+        ``ρ`` is set to 0, never Inf/NaN.
+
+        ``b̃`` is ``b`` on the padded grid (:meth:`extend`): ``boundary="zero"`` (default here)
+        zero-pads it, which claims that the Gram image is zero outside the volume — it is not
+        (the kernel reaches twice the volume's width), and the solve rings at the faces.
+        ``"edge"`` (what ``gram-wiener`` uses) replicates the faces into the pad with a
+        smooth taper (``taper``); ``"reflect"`` mirrors them.
         """
         self._check(b, "b")
         k2 = jnp.abs(self.kernel_hat) ** 2
         lam_abs = lam * jnp.max(k2)
-        u_hat = jnp.conj(self.kernel_hat) * jnp.fft.rfftn(self._embed(b)) / (k2 + lam_abs)
+        b_pad = self.extend(b, boundary, taper)
+        u_hat = jnp.conj(self.kernel_hat) * jnp.fft.rfftn(b_pad) / (k2 + lam_abs)
         n = self.vol_shape
         u = jnp.fft.irfftn(u_hat, s=self.fft_shape)[:n[0], :n[1], :n[2]]
         w = self.weight[None, None, :]

@@ -165,6 +165,46 @@ def test_wiener_is_the_exact_circulant_tikhonov_solution():
     np.testing.assert_allclose(u, ud, rtol=1e-8, atol=1e-10)
 
 
+def test_extend_continues_the_faces_with_a_taper_and_zero_is_the_old_embedding():
+    G = gram.GramOperator(RNG.random((9, 9, 5)), (6, 6, 4))
+    b = jnp.asarray(RNG.random((6, 6, 4)) + 1.0)
+    np.testing.assert_array_equal(G.extend(b, "zero"), G._embed(b))
+    o, n, f = G._offset, G.vol_shape, G.fft_shape
+    for mode in ("edge", "reflect"):
+        e = np.asarray(G.extend(b, mode, taper=0.5))
+        inner = e[o[0]:o[0] + n[0], o[1]:o[1] + n[1], o[2]:o[2] + n[2]]
+        np.testing.assert_allclose(inner, b)           # the volume itself untouched
+        assert np.all(np.isfinite(e)) and e.min() >= 0.0
+        # just past the +x face: the face value (edge) times a taper weight in (0, 1)
+        # (for "reflect" the first mirrored slice is the face slice too)
+        ratio = e[o[0] + n[0], o[1]:o[1] + n[1], o[2]:o[2] + n[2]] / b[-1]
+        assert np.all(ratio > 0.3) and np.all(ratio < 1.0)
+        # the far half of the pad (where the periodic grid wraps) is zero
+        far = (o[0] + n[0] + (f[0] - n[0]) // 2) % f[0]
+        assert np.all(e[far] == 0.0)
+    with pytest.raises(ValueError, match="boundary"):
+        G.extend(b, "wrap")
+    with pytest.raises(ValueError, match="taper"):
+        G.extend(b, "edge", taper=1.5)
+
+
+def test_gram_wiener_defaults_to_edge_padding():
+    scan = nj.Scan.confocal(nj.Scan.grid((0, 0), 0.4, (8, 8)), grid_shape=(8, 8))
+    t = nj.TimeAxis(0.0, 0.01, 160)
+    grid = nj.VolumeGrid([-0.1, -0.1, 0.2], [0.1, 0.1, 0.4], (6, 6, 6))
+    rho = np.zeros(grid.shape)
+    rho[2, 3, 2] = 1.0
+    meas = nj.Measurement(scan, t, nj.forward(scan, t, grid, rho, falloff=True))
+    edge = nj.reconstruct(meas, grid, method="gram-wiener", snr=1e3)
+    zero = nj.reconstruct(meas, grid, method="gram-wiener", snr=1e3, boundary="zero")
+    assert edge.info["options"]["boundary"] == "edge"
+    assert not np.allclose(np.asarray(edge.albedo), np.asarray(zero.albedo))
+    for r in (edge, zero):
+        assert np.unravel_index(np.argmax(np.asarray(r.albedo)), grid.shape) == (2, 3, 2)
+    with pytest.raises(ValueError, match="boundary"):
+        nj.reconstruct(meas, grid, method="gram-wiener", boundary="periodic")
+
+
 def test_cg_normal_against_dense_solve_and_honest_flag():
     A = RNG.random((30, 12))
     N = A.T @ A

@@ -7,7 +7,7 @@ of their sums, and the share of the direction weight the finite wall covers (the
 prediction of that ratio), and the error of each kernel in the operator sense,
 ``‖AᵀA p − f ∗ (z⁻ᵖ p)‖ / ‖AᵀA p‖`` over four random sparse probe volumes ``p``.
 
-Run:  python benchmarks/bench_analytic_kernel.py [--quick]
+Run:  python benchmarks/bench_analytic_kernel.py [--quick] [--kinds confocal,5d] [--walls 0.5,1,2,4]
 """
 
 from __future__ import annotations
@@ -54,12 +54,13 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--walls", default="0.5,1,2,4")
+    ap.add_argument("--kinds", default="confocal,5d")
     args = ap.parse_args()
     print(f"machine: {describe(jax_device=True)}")
     print(f"{'scan':<10}{'wall m':>7}{'share':>7}{'analytic s':>11}{'sampled s':>10}"
           f"{'corr':>7}{'rel L2':>8}{'sum a/s':>8}{'1/share':>8}"
           f"{'  operator error: sampled':>26}{'analytic':>9}{'analytic+wall':>14}")
-    for kind in ("confocal", "5d"):
+    for kind in args.kinds.split(","):
         for wall in map(float, args.walls.split(",")):
             scan, t, grid = geometry("confocal" if kind == "confocal" else "5d", wall, args.quick)
             t0 = time.perf_counter()

@@ -38,10 +38,9 @@ from ._lattice import (
     box_resample,
     lateral_resample,
     lattice_data,
-    lattice_grid,
     resolve_dtype,
 )
-from .lct import _confocal_input, _pair_sharded
+from .lct import _confocal_input, _interp_and_grid, _pair_sharded
 
 __all__ = ["fk"]
 
@@ -145,13 +144,7 @@ def fk_setup(scan, time, lat, grid, *, falloff=True, interp="linear", dtype=None
     """Check the options and prepare an f-k run of a confocal lattice scan (no data needed)."""
     if not isinstance(falloff, bool | np.bool_):
         raise ValueError(f"falloff: expected True or False, got {falloff!r}")
-    if interp not in ("linear", "nearest"):
-        raise ValueError(f"interp: expected 'linear' or 'nearest', got {interp!r}")
-    if grid is None:
-        grid = lattice_grid(scan, time)
-    elif not isinstance(grid, VolumeGrid):
-        raise ValueError(f"grid: expected a nlosjax.VolumeGrid or None, got "
-                         f"{type(grid).__name__}")
+    grid = _interp_and_grid(scan, time, interp, grid)
     dt = resolve_dtype(None, dtype)
     t0, w, n_t = float(time.t0), float(time.bin_width), int(time.n_bins)
     ds = w / 2

@@ -209,6 +209,18 @@ class LCTSetup:
         return albedo, info
 
 
+def _interp_and_grid(scan, time, interp, grid):
+    """Check ``interp``; the requested grid, or the scan's native lattice when ``None``."""
+    if interp not in ("linear", "nearest"):
+        raise ValueError(f"interp: expected 'linear' or 'nearest', got {interp!r}")
+    if grid is None:
+        return lattice_grid(scan, time)
+    if not isinstance(grid, VolumeGrid):
+        raise ValueError(f"grid: expected a nlosjax.VolumeGrid or None, got "
+                         f"{type(grid).__name__}")
+    return grid
+
+
 def lct_setup(scan, time, lat, grid, *, snr=0.1, falloff=True, interp="linear", n_v=None,
               dtype=None) -> LCTSetup:
     """Check the options and prepare an LCT run of a confocal lattice scan (no data needed)."""
@@ -216,13 +228,7 @@ def lct_setup(scan, time, lat, grid, *, snr=0.1, falloff=True, interp="linear", 
     snr = float(snr)
     if not (math.isfinite(snr) and snr > 0):
         raise ValueError(f"snr: expected a positive number, got {snr}")
-    if interp not in ("linear", "nearest"):
-        raise ValueError(f"interp: expected 'linear' or 'nearest', got {interp!r}")
-    if grid is None:
-        grid = lattice_grid(scan, time)
-    elif not isinstance(grid, VolumeGrid):
-        raise ValueError(f"grid: expected a nlosjax.VolumeGrid or None, got "
-                         f"{type(grid).__name__}")
+    grid = _interp_and_grid(scan, time, interp, grid)
     dt = resolve_dtype(None, dtype)
     v_edges, u_edges = _v_ladder(lat, time, grid, n_v)
     n_v = len(v_edges) - 1

@@ -175,9 +175,10 @@ def test_extend_continues_the_faces_with_a_taper_and_zero_is_the_old_embedding()
         inner = e[o[0]:o[0] + n[0], o[1]:o[1] + n[1], o[2]:o[2] + n[2]]
         np.testing.assert_allclose(inner, b)           # the volume itself untouched
         assert np.all(np.isfinite(e)) and e.min() >= 0.0
-        # just past the +x face: the face value (edge) times a taper weight in (0, 1)
-        # (for "reflect" the first mirrored slice is the face slice too)
-        ratio = e[o[0] + n[0], o[1]:o[1] + n[1], o[2]:o[2] + n[2]] / b[-1]
+        # just past the +x face: the face slice ("edge") or the one inside it ("reflect",
+        # mirrored about the face voxel) times a taper weight in (0, 1)
+        src = b[-1] if mode == "edge" else b[-2]
+        ratio = e[o[0] + n[0], o[1]:o[1] + n[1], o[2]:o[2] + n[2]] / src
         assert np.all(ratio > 0.3) and np.all(ratio < 1.0)
         # the far half of the pad (where the periodic grid wraps) is zero
         far = (o[0] + n[0] + (f[0] - n[0]) // 2) % f[0]

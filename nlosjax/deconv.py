@@ -60,8 +60,10 @@ def gram_kernel(meas: Measurement, grid: VolumeGrid, kernel, *, falloff, interp,
 
 
 @functools.partial(jax.jit, static_argnames=("boundary", "taper"))
-def wiener(G: GramOperator, b, lam, boundary="zero", taper=0.5):
-    """Jitted :meth:`GramOperator.wiener`."""
+def wiener(G: GramOperator, b, lam, boundary="edge", taper=0.5):
+    """Jitted :meth:`GramOperator.wiener`, by default with the backprojection continued past
+    the faces as ``gram-wiener`` does (the warm starts use it: from a zero-padded Wiener
+    solution LSMR needed more than 30 steps to undo the face rings on the 5-D bunny)."""
     return G.wiener(b, lam, boundary=boundary, taper=taper)
 
 

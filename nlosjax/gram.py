@@ -35,7 +35,10 @@ def depth_power(scan: Scan, falloff: bool) -> int:
     the PSF mass of the discretised ``(A>0)ᵀA`` falls as ``z^-2.1 … z^-2.5`` (measured on a
     3 m wall, confocal and 5D; ``tests/test_gram.py::test_measured_depth_powers``), and leaving
     it out raises the convolution's relative error from 8 % to 19 % on the test geometry of
-    ``test_gram_convolution_against_explicit_gram``. Pass ``power=`` to override.
+    ``test_gram_convolution_against_explicit_gram``. The derivation in :mod:`nlosjax.analytic`
+    agrees: for a confocal scan of an infinite wall ``(A>0)ᵀA`` is exactly ``f / z²``, and for
+    5-D scans it has no infinite-wall kernel at all (its integral diverges at grazing angles),
+    so its depth dependence is the finite wall's. Pass ``power=`` to override.
     """
     if not falloff:
         return 2

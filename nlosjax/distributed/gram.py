@@ -98,12 +98,14 @@ class ShardedGram(GramOperator):
         k = jnp.conj(self.kernel_hat) if conj else self.kernel_hat
         return self._irfftn(self._rfftn(vol_padded_at_origin) * k)
 
-    def wiener(self, b, lam):
-        """As :meth:`GramOperator.wiener`, on the distributed FFT."""
+    def wiener(self, b, lam, boundary: str = "zero", taper: float = 0.5):
+        """As :meth:`GramOperator.wiener` (same ``boundary``/``taper``), on the distributed
+        FFT."""
         self._check(b, "b")
         k2 = jnp.abs(self.kernel_hat) ** 2
         lam_abs = lam * jnp.max(k2)
-        u_hat = jnp.conj(self.kernel_hat) * self._rfftn(self._embed(b)) / (k2 + lam_abs)
+        b_pad = self.extend(b, boundary, taper)
+        u_hat = jnp.conj(self.kernel_hat) * self._rfftn(b_pad) / (k2 + lam_abs)
         n = self.vol_shape
         u = self._irfftn(u_hat)[:n[0], :n[1], :n[2]]
         w = self.weight[None, None, :]
@@ -198,7 +200,7 @@ def solve(solver, problem: LeastSquares, x0=None, *, unroll: bool = False):
     return _solve_jit(solver, problem, place(x0), unroll)
 
 
-@jax.jit
-def wiener(G: ShardedGram, b, lam):
+@functools.partial(jax.jit, static_argnames=("boundary", "taper"))
+def wiener(G: ShardedGram, b, lam, boundary="zero", taper=0.5):
     """Jitted :meth:`ShardedGram.wiener` (``b`` may be sharded or not)."""
-    return G.wiener(b, lam)
+    return G.wiener(b, lam, boundary=boundary, taper=taper)

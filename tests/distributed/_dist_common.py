@@ -40,6 +40,14 @@ class Script:
                                      stderr=subprocess.PIPE, text=True)
         self._out = None
 
+    def close(self):
+        """Stop the script if it still runs and reap it; an unread pipe left open is a
+        ResourceWarning (an error under the suite's warning filter) when the session ends."""
+        if self.proc.poll() is None:
+            self.proc.kill()
+        if self.proc.stdout is not None and not self.proc.stdout.closed:
+            self.proc.communicate()
+
     def result(self):
         if self._out is None:
             try:

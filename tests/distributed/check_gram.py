@@ -38,6 +38,8 @@ apply = jax.jit(lambda g, v: g(v))
 out["call"] = rel(apply(SG, xs), G(x))
 out["adjoint"] = rel(jax.jit(lambda g, v: g.adjoint(v))(SG, xs), G.adjoint(x))
 out["wiener"] = rel(D.wiener(SG, xs, 1e-3), G.wiener(x, 1e-3))
+out["wiener_edge"] = rel(D.wiener(SG, xs, 1e-3, boundary="edge"),
+                         G.wiener(x, 1e-3, boundary="edge"))
 out["call_spec"] = str(apply(SG, xs).sharding.spec)
 # an operator whose FFT grid does not divide: re-padded, same linear convolution
 G2 = GramOperator(jnp.asarray(rng.random((7, 7, 5))), vs, w)

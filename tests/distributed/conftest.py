@@ -15,6 +15,4 @@ def scripts():
         started[f"host{pid}"] = Script("mh_worker.py", port, pid, devices=2, timeout=240)
     yield started
     for s in started.values():
-        if s.proc.poll() is None:
-            s.proc.kill()
-            s.proc.communicate()
+        s.close()

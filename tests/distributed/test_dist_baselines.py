@@ -16,9 +16,7 @@ def runs():
     started = {part: Script("check_baselines.py", part, devices=8) for part in ("grid", "solve")}
     yield started
     for s in started.values():
-        if s.proc.poll() is None:
-            s.proc.kill()
-            s.proc.communicate()
+        s.close()
 
 
 @pytest.fixture(scope="module")

@@ -59,7 +59,7 @@ def test_memory_plan_suggests_a_sharding_that_fits(ops_result):
 
 
 def test_gram_matches_single_device(gram_result):
-    for k in ("call", "adjoint", "wiener", "repad_call"):
+    for k in ("call", "adjoint", "wiener", "wiener_edge", "repad_call"):
         assert gram_result[k] < TOL, k
     assert gram_result["call_spec"].startswith(("PartitionSpec('d'", "P('d'"))
     assert gram_result["repad_shapes"][1][0] % 4 == 0 and gram_result["repad_shapes"][0] != \

@@ -196,8 +196,9 @@ def test_gram_wiener_defaults_to_edge_padding():
     rho = np.zeros(grid.shape)
     rho[2, 3, 2] = 1.0
     meas = nj.Measurement(scan, t, nj.forward(scan, t, grid, rho, falloff=True))
-    edge = nj.reconstruct(meas, grid, method="gram-wiener", snr=1e3)
-    zero = nj.reconstruct(meas, grid, method="gram-wiener", snr=1e3, boundary="zero")
+    k = "analytic"  # no PSFs: this is about the padding, not the kernel
+    edge = nj.reconstruct(meas, grid, method="gram-wiener", snr=1e3, kernel=k)
+    zero = nj.reconstruct(meas, grid, method="gram-wiener", snr=1e3, boundary="zero", kernel=k)
     assert edge.info["options"]["boundary"] == "edge"
     assert not np.allclose(np.asarray(edge.albedo), np.asarray(zero.albedo))
     for r in (edge, zero):

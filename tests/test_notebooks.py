@@ -6,6 +6,7 @@ not as a stale picture.
 
 from __future__ import annotations
 
+import asyncio
 import time
 from pathlib import Path
 
@@ -34,17 +35,42 @@ def test_notebook_is_stripped(path):
             assert cell.execution_count is None, f"{path.name}: execution_count is set"
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
-def test_notebook_executes(path, monkeypatch):
-    monkeypatch.setenv("NLOSJAX_NB_SMALL", "1")
-    monkeypatch.setenv("NLOSJAX_PROGRESS", "0")
-    monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
+async def _execute(path, slots):
     nb = nbformat.read(path, as_version=4)
     client = nbclient.NotebookClient(nb, timeout=300, kernel_name="python3",
                                      resources={"metadata": {"path": str(NB_DIR)}})
-    t0 = time.perf_counter()
-    client.execute()  # raises CellExecutionError with the cell and traceback on an error
-    elapsed = time.perf_counter() - t0
+    async with slots:
+        t0 = time.perf_counter()
+        try:  # raises CellExecutionError with the cell and traceback on an error
+            await client.async_execute()
+        except Exception as exc:  # reported by the notebook's own test
+            return nb, time.perf_counter() - t0, exc
+        return nb, time.perf_counter() - t0, None
+
+
+async def _execute_all(paths):
+    slots = asyncio.Semaphore(2)
+    done = await asyncio.gather(*(_execute(p, slots) for p in paths))
+    return {p.stem: r for p, r in zip(paths, done, strict=True)}
+
+
+@pytest.fixture(scope="module")
+def executed():
+    """Every notebook executed at the small size, two kernels at a time (one event loop): a
+    kernel spends much of its time importing and compiling on one core, so two overlap well
+    on 2 cores."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("NLOSJAX_NB_SMALL", "1")
+        mp.setenv("NLOSJAX_PROGRESS", "0")
+        mp.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
+        return asyncio.run(_execute_all(NOTEBOOKS))
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_notebook_executes(path, executed):
+    nb, elapsed, error = executed[path.stem]
+    if error is not None:
+        raise error
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs]
     assert not [o for o in outputs if o.output_type == "error"]
     images = [o for o in outputs if o.output_type == "display_data" and "image/png" in o.data]
@@ -52,5 +78,6 @@ def test_notebook_executes(path, monkeypatch):
     text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
     assert "notebook ran in" in text
     # at the small size every notebook is quick; a slow one means the size switch broke
-    assert elapsed < 150, f"{path.name} took {elapsed:.0f} s at the small size"
+    # (two run at a time, so the bound is the sum of two)
+    assert elapsed < 200, f"{path.name} took {elapsed:.0f} s at the small size"
     print(f"{path.name}: {elapsed:.1f} s")

@@ -40,10 +40,11 @@ def test_demo_runs_every_method_and_writes_outputs(tmp_path):
 
 def test_demo_is_reproducible(tmp_path):
     cfg = dataclasses.replace(SMALL, scan_points=6, grid_shape=(8, 8, 8), n_samples=2000)
-    a = demo.run_demo(tmp_path / "a", cfg, ["bp"], warm=False, plots=False, verbose=False)
+    a = demo.run_demo(tmp_path / "a", cfg, ["bp"], warm=True, plots=False, verbose=False)
     b = demo.run_demo(tmp_path / "b", cfg, ["bp"], warm=False, plots=False, verbose=False)
     keys = ("depth_mean", "depth_median", "depth_rmse", "iou", "mip_psnr")
     assert [a["rows"][0][k] for k in keys] == [b["rows"][0][k] for k in keys]
+    assert a["rows"][0]["warm_s"] > 0 and "warm_s" not in b["rows"][0]
     with pytest.raises(ValueError, match="unknown"):
         demo.run_demo(tmp_path / "c", cfg, ["no-such-method"], verbose=False)
 

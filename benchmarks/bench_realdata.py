@@ -54,29 +54,14 @@ CAPTURES = {
 
 
 def load_capture(name, quick):
-    """``(measurement, grid)`` for a capture, or ``None`` when its file is absent."""
-    from nlosjax.baselines import lattice_grid
-    from nlosjax.io import LCT_REFERENCE, downsample_grid, paper_grid
+    """``(measurement, grid)`` for a capture (the grids of ``bench_baselines.py``), or
+    ``None`` when its file is absent."""
+    from bench_baselines import _load  # same folder: run as ``python benchmarks/...``
 
-    path = DATA / CAPTURES[name]
-    if not path.exists():
+    loaded = _load(name, quick)
+    if loaded is None:
         return None
-    if name == "su":
-        m = nj.load(path, **LCT_REFERENCE)
-        if quick:
-            m = downsample_grid(m, 2)
-        grid = lattice_grid(m.scan, m.time, z_range=(0.4, 1.2),
-                            voxel_size=0.8 / (32 if quick else 64))
-    else:
-        m = nj.load(path)
-        box = paper_grid(path)
-        if name == "bunny":
-            if quick:
-                m = downsample_grid(m, 2)
-            shape = (32, 32, 24) if quick else (64, 64, 32)
-        else:
-            shape = (26, 26, 32) if quick else (52, 52, 52)
-        grid = nj.VolumeGrid(box.lo, box.hi, shape)
+    m, grid, _ = loaded
     return m.with_data(jnp.asarray(m.data, jnp.float32)), grid
 
 

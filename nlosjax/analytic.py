@@ -46,6 +46,8 @@ with ``Q = P`` (confocal, ``c = 2a``) or ``Q = P ∗ P`` (5-D, ``c = a + b``).
 
 from __future__ import annotations
 
+from math import comb
+
 import numpy as np
 
 from .geometry import Scan, TimeAxis, VolumeGrid
@@ -78,8 +80,6 @@ def direction_projection(a, cos_alpha, n: int):
     J = [phi0, s0]
     for k in range(2, n + 1):
         J.append(c0 ** (k - 1) * s0 / k + (k - 1) / k * J[k - 2])
-    from math import comb
-
     total = np.zeros(np.broadcast(A, B).shape)
     for k in range(n + 1):
         total = total + comb(n, k) * A ** (n - k) * B ** k * J[k]

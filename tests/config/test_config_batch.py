@@ -7,37 +7,19 @@ import os
 import signal
 import subprocess
 import sys
-import textwrap
 import time
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
+from config_helpers import TINY, temp_files, write
 
 import nlosjax as nj
 from nlosjax import cli, reconstruction
 from nlosjax.config import batch, schema
 
-TINY = """\
-name: tiny
-data:
-  simulate:
-    scan_points: 6
-    n_samples: 2000
-    noise: {photons: 1.0e5, dark: 0.01, ambient: 0.01, jitter_sigma: 0.006}
-grid:
-  shape: [8, 8, 8]
-metrics: {gt_points: 500}
-"""
-
 PNG = b"\x89PNG\r\n\x1a\n"
-
-
-def write(tmp_path, text, name="tiny.yaml") -> Path:
-    p = tmp_path / name
-    p.write_text(textwrap.dedent(text))
-    return p
 
 
 def tiny(tmp_path, methods="[bp, {method: fbp, sweep: {filter: [laplacian, depth]}}]",
@@ -55,10 +37,6 @@ def count_reconstructions(monkeypatch):
 
     monkeypatch.setattr(reconstruction, "reconstruct", counting)
     return calls
-
-
-def temp_files(root: Path):
-    return [p for p in root.rglob("*") if p.name.startswith(".") and ".tmp" in p.name]
 
 
 def test_tiny_batch_end_to_end(tmp_path):

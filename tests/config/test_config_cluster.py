@@ -8,10 +8,8 @@ import os
 import signal
 import subprocess
 import sys
-import textwrap
 import threading
 import time
-from pathlib import Path
 
 import h5py
 import numpy as np
@@ -19,20 +17,11 @@ import pytest
 
 pytest.importorskip("distributed")  # in the dev extra: this runs in CI
 
+from config_helpers import TINY, temp_files, write  # noqa: E402
+
 from nlosjax import cli  # noqa: E402
 from nlosjax.config import batch, cluster, schema  # noqa: E402
 
-TINY = """\
-name: tiny
-data:
-  simulate:
-    scan_points: 6
-    n_samples: 2000
-    noise: {photons: 1.0e5, dark: 0.01, ambient: 0.01, jitter_sigma: 0.006}
-grid:
-  shape: [8, 8, 8]
-metrics: {gt_points: 500}
-"""
 #: scored against a reference volume too (one task of its own on the cluster)
 TINY_REF = TINY.replace("metrics: {gt_points: 500}",
                         "metrics: {gt_points: 500, reference: {method: bp, options: {falloff: "
@@ -42,17 +31,6 @@ SWEEP = ("methods: [{method: bp, sweep: {interp: [linear, nearest, bogus], "
          "falloff: [false, true]}}]\n")
 #: 4 runs that all finish
 GOOD = "methods: [{method: bp, sweep: {interp: [linear, nearest], falloff: [false, true]}}]\n"
-
-
-def write(folder: Path, text: str, name: str) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    p = folder / name
-    p.write_text(textwrap.dedent(text))
-    return p
-
-
-def temp_files(root: Path):
-    return [p for p in root.rglob("*") if p.name.startswith(".") and ".tmp" in p.name]
 
 
 @pytest.fixture(scope="module")

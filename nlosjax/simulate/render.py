@@ -11,7 +11,8 @@ binned with the triangle split between the two nearest bin centres of the core's
 ``l_p`` with the direction ``l_p → x_j``, the sample normal with ``x_j → l_p`` and with
 ``x_j → s_p``, and the wall normal at ``s_p`` with ``s_p → x_j``. Optional visibility drops the
 samples hidden from ``l_p`` or ``s_p`` by the scene itself (trimesh ray queries, Embree through
-``embreex`` when installed).
+``embreex`` when installed, else trimesh's own intersector over ``rtree``; both give the same
+mask, checked in the tests).
 
 The hot loop follows :mod:`nlosjax.operators`: a jitted ``lax.scan`` over chunks of pairs, the
 points kept as separate x, y, z arrays (no reductions over a last axis of 3), and a scatter-add
@@ -240,8 +241,27 @@ def visibility_mask(occluder, points, normals, wall_points, *, weight=None,
             continue
         # leave the own face on the side of the wall point (works for open surfaces too)
         o = p[act] + offset * (np.sign(side[act])[:, None] * nrm[act] + d[act])
-        vis[i, act] = ~np.asarray(engine.intersects_any(o, d[act]), bool)
+        vis[i, act] = ~_blocked(engine, o, d[act])
     return vis
+
+
+def _blocked(engine, origins, directions) -> np.ndarray:
+    """Whether each ray meets a face strictly in front of its origin.
+
+    The engines disagree on what "in front" means: Embree starts rays at ``tnear = 0``, while
+    trimesh's pure-Python intersector also reports faces up to 1e-6 m *behind* the origin, so a
+    sample nudged off its face by less than that was shadowed by its own face (19 % of a lit
+    hemisphere). Asking for every hit with its location and keeping those at a positive
+    distance along the ray gives the same answer with either engine.
+    """
+    _, index_ray, loc = engine.intersects_id(origins, directions, multiple_hits=True,
+                                             return_locations=True)
+    index_ray = np.asarray(index_ray, np.int64)
+    hit = np.zeros(len(origins), bool)
+    if index_ray.size:
+        dist = np.sum((np.asarray(loc) - origins[index_ray]) * directions[index_ray], axis=1)
+        hit[index_ray[dist > 0.0]] = True
+    return hit
 
 
 class _VisRows:

@@ -344,27 +344,29 @@ def test_clear_errors():
         sim.render_mesh(scan, time, behind, 100)
 
 
-# ---------------------------------------------------------------------------------------------
-# visibility
-# ---------------------------------------------------------------------------------------------
-def _has_ray_engine():
+def _has_embree() -> bool:
     import trimesh.ray
 
-    if trimesh.ray.has_embree:
-        return True
-    try:
-        import rtree  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    return bool(trimesh.ray.has_embree)
 
 
-needs_rays = pytest.mark.skipif(not _has_ray_engine(),
-                                reason="trimesh ray queries need embreex or rtree")
+@pytest.fixture(params=["pure", "embree"])
+def ray_engine(request, monkeypatch):
+    """Run a visibility test with trimesh's pure-Python intersector (rtree, a dependency) and,
+    where ``embreex`` is installed, with Embree: the simulator's answer must not depend on it."""
+    import trimesh.ray.ray_triangle
+
+    from nlosjax.simulate import render
+
+    if request.param == "pure":
+        monkeypatch.setattr(render, "_ray_engine",
+                            lambda mesh: trimesh.ray.ray_triangle.RayMeshIntersector(mesh))
+    elif not _has_embree():
+        pytest.skip("embreex not installed (optional: pip install embreex)")
+    return request.param
 
 
-@needs_rays
-def test_visibility_of_a_sphere_is_its_lit_hemisphere():
+def test_visibility_of_a_sphere_is_its_lit_hemisphere(ray_engine):
     mesh = sim.sphere((0.02, -0.03, 0.5), 0.1, subdivisions=4)
     s = sim.sample_surface(mesh, 3000, seed=0)
     wall = np.array([[0.0, 0.0, 0.0], [0.3, 0.2, 0.0]])
@@ -377,8 +379,7 @@ def test_visibility_of_a_sphere_is_its_lit_hemisphere():
         assert 0.3 < vis[i].mean() < 0.7
 
 
-@needs_rays
-def test_visibility_occluder_drops_shadowed_points():
+def test_visibility_occluder_drops_shadowed_points(ray_engine):
     front = sim.plane((0.0, 0.0, 0.3), 0.06)  # a 6 cm square 0.3 m deep ...
     back_mesh = sim.plane((0.0, 0.0, 0.5), 0.3)  # ... shadows part of a plane at 0.5 m
     scene = sim.Scene.from_parts(front, back_mesh)

@@ -52,6 +52,7 @@ import numpy as np
 
 from .geometry import Scan, TimeAxis, VolumeGrid
 from .gram import depth_power, kernel_shape_for
+from .lattice import infer_lattice
 
 __all__ = ["analytic_kernel", "continuum_kernel", "direction_projection", "wall_sample_area",
            "wall_weight_fraction"]
@@ -236,20 +237,15 @@ def wall_sample_area(points, name: str = "scan points") -> float:
     if np.max(np.abs(p[:, 2])) > 1e-9:
         raise ValueError(f"{name}: the analytic kernel assumes the wall in the plane z = 0 "
                          f"(z ranges over [{p[:, 2].min():.4g}, {p[:, 2].max():.4g}] m)")
-    pitches = []
-    for ax, label in ((0, "x"), (1, "y")):
-        u = np.unique(np.round(p[:, ax], 9))
-        if u.size < 2:
-            raise ValueError(f"{name}: a single {label} coordinate: not a 2-D wall lattice; "
-                             "pass sample_area= (m² per point)")
-        step = np.diff(u)
-        if np.ptp(step) > 1e-6 * max(step.mean(), 1e-12):
-            raise ValueError(f"{name}: {label} coordinates are not evenly spaced; pass "
-                             "sample_area= (m² per point)")
-        pitches.append(step.mean())
-        if ax == 1 and len(np.unique(np.round(p[:, 0], 9))) * u.size != len(p):
-            raise ValueError(f"{name}: not a complete n_x × n_y lattice; pass sample_area= "
-                             "(m² per point)")
+    # the lattice is inferred from the points: any order, float32-rounded coordinates
+    try:
+        wl = infer_lattice(p, name)
+    except ValueError as exc:
+        raise ValueError(f"{exc}; pass sample_area= (m² per point)") from None
+    if not all(wl.uniform):
+        raise ValueError(f"{name}: {'xy'[wl.uniform.index(False)]} coordinates are not evenly "
+                         "spaced; pass sample_area= (m² per point)")
+    pitches = wl.pitch
     return float(pitches[0] * pitches[1])
 
 

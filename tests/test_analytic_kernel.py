@@ -161,8 +161,12 @@ def test_bad_inputs_name_the_field():
         analytic_kernel(nj.Scan.confocal(wall + [0, 0, 0.1]), t, grid)
     jittered = wall.copy()
     jittered[3, 0] += 0.01
-    with pytest.raises(ValueError, match="scan.sensor_points.*evenly spaced"):
+    with pytest.raises(ValueError, match="scan.sensor_points.*not a complete lattice.*sample_area"):
         analytic_kernel(nj.Scan.confocal(jittered), t, grid)
+    uneven = wall.copy()
+    uneven[:, 0] = np.sign(uneven[:, 0]) * uneven[:, 0] ** 2
+    with pytest.raises(ValueError, match="scan.sensor_points: x coordinates are not evenly"):
+        analytic_kernel(nj.Scan.confocal(uneven), t, grid)
     with pytest.raises(ValueError, match="complete"):
         wall_sample_area(wall[:-1])
     assert wall_sample_area(wall) == pytest.approx((1.0 / 8) ** 2)

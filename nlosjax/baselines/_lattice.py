@@ -1,7 +1,8 @@
 """Confocal scan lattices and the resampling shared by the grid methods (LCT, f-k, fast BP).
 
 A *confocal lattice* is a confocal scan whose points form a regular ``(n_x, n_y)`` grid on a
-planar wall ``z = z_wall``: point ``(i, j)`` at ``(x0 + i·dx, y0 + j·dy, z_wall)``. The
+planar wall ``z = z_wall``: node ``(i, j)`` at ``(x0 + i·dx, y0 + j·dy, z_wall)``, the points
+listed in any order (inferred by :mod:`nlosjax.lattice`). The
 Stanford files (points ``linspace(-w, w, N)``) and :meth:`nlosjax.Scan.grid` (pixel centres)
 are both lattices; only the pitch and the origin differ.
 
@@ -17,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry import Scan, TimeAxis, VolumeGrid
+from ..lattice import infer_lattice
 from ..measurement import Measurement
 
 __all__ = ["ConfocalLattice", "confocal_lattice", "lattice_grid", "lattice_data",
@@ -42,7 +44,10 @@ class ConfocalLattice:
         Depth (m) of the wall plane.
     flip : (bool, bool)
         Whether the scan's x (y) index runs towards decreasing coordinates; the data are
-        reversed along that axis by :func:`lattice_data`.
+        reversed along that axis by :func:`lattice_data` (inferred lattices fold this into
+        ``order`` and keep it False).
+    order : tuple of int or None
+        Pair index of each lattice node, x-major (``None``: the pairs already are).
     """
 
     shape: tuple[int, int]
@@ -50,6 +55,7 @@ class ConfocalLattice:
     pitch: tuple[float, float]
     z_wall: float
     flip: tuple[bool, bool] = (False, False)
+    order: tuple[int, ...] | None = None
 
     def axes(self):
         """Lattice coordinates along x and y (m), two 1-D float64 arrays."""
@@ -63,65 +69,47 @@ class ConfocalLattice:
 
 
 def _problem(scan: Scan) -> str | None:
-    """Why ``scan`` is not a confocal lattice on a planar wall (None when it is)."""
+    """Why ``scan`` is not confocal (None when it is); the lattice is checked by inference."""
     if not isinstance(scan, Scan):
         return f"expected a nlosjax.Scan, got {type(scan).__name__}"
     if scan.kind != "confocal":
         return (f"the scan is {scan.kind!r}, not confocal (convert non-confocal data with "
                 "nlosjax.baselines.nmo_to_confocal first)")
-    gs = scan.grid_shape
-    if gs is None or len(gs) != 2:
-        return ("the scan was not taken on a regular grid (Scan.grid_shape is "
-                f"{gs!r}; a confocal grid scan has grid_shape = (n_x, n_y))")
-    if min(gs) < 2:
-        return f"the scan grid {gs} needs at least 2 points along x and along y"
     return None
 
 
 def confocal_lattice(scan: Scan, name: str = "measurement.scan") -> ConfocalLattice:
-    """The lattice of a confocal grid scan on a planar wall, or a ValueError naming the problem.
+    """The lattice of a confocal scan on a planar wall, or a ValueError naming the problem.
+
+    The lattice is inferred from the points (:func:`nlosjax.lattice.infer_lattice`): any
+    order, either handedness, float32-rounded coordinates; ``Scan.grid_shape`` is not needed.
 
     Parameters
     ----------
     scan : Scan
-        Confocal scan with ``grid_shape = (n_x, n_y)`` and x-major points.
+        Confocal scan whose points form an evenly spaced ``n_x × n_y`` lattice.
     name : str
         Name used in error messages.
     """
     why = _problem(scan)
     if why is not None:
         raise ValueError(f"{name}: {why}")
-    n_x, n_y = scan.grid_shape
-    pts = np.asarray(scan.sensor_points, np.float64).reshape(n_x, n_y, 3)
-    x, y, z = pts[..., 0], pts[..., 1], pts[..., 2]
-    dx = (x[-1, 0] - x[0, 0]) / (n_x - 1)
-    dy = (y[0, -1] - y[0, 0]) / (n_y - 1)
-    if dx == 0 or dy == 0:
-        raise ValueError(f"{name}: the scan points do not form an x-major (n_x, n_y) grid "
-                         "(x must change along the first grid axis, y along the second)")
-    tol = _POS_TOL * min(abs(dx), abs(dy))
-    ex = x[0, 0] + dx * np.arange(n_x)[:, None]
-    ey = y[0, 0] + dy * np.arange(n_y)[None, :]
-    if np.max(np.abs(x - ex)) > tol or np.max(np.abs(y - ey)) > tol:
-        raise ValueError(
-            f"{name}: the scan points are not a regular lattice (largest deviation from a "
-            f"uniform x-major grid: {max(np.max(np.abs(x - ex)), np.max(np.abs(y - ey))):.3g} "
-            f"m, pitch {abs(dx):.4g} x {abs(dy):.4g} m); grid methods need uniform spacing")
-    if np.ptp(z) > tol:
-        raise ValueError(
-            f"{name}: the relay wall is not planar: scan points span z = [{z.min():.4g}, "
-            f"{z.max():.4g}] m; LCT, f-k and the fast backprojection need a planar wall "
-            "z = const (use the voxel-driven nlosjax.backproject for non-planar walls)")
-    fx, fy = bool(dx < 0), bool(dy < 0)
-    x0 = float(x[-1, 0]) if fx else float(x[0, 0])
-    y0 = float(y[0, -1]) if fy else float(y[0, 0])
-    return ConfocalLattice((n_x, n_y), (x0, y0), (abs(float(dx)), abs(float(dy))),
-                           float(np.mean(z)), (fx, fy))
+    wl = infer_lattice(scan.sensor_points, f"{name}.sensor_points")
+    if not all(wl.uniform):
+        axis = "xy"[wl.uniform.index(False)]
+        raise ValueError(f"{name}.sensor_points: the {wl.shape[0]}×{wl.shape[1]} grid is not "
+                         f"evenly spaced along {axis}; grid methods (LCT, f-k) need uniform "
+                         "spacing (the voxel-driven methods take any points)")
+    order = None if wl.is_identity else tuple(int(i) for i in wl.order)
+    return ConfocalLattice(wl.shape, wl.origin, wl.pitch, wl.z_wall, (False, False), order)
 
 
 def lattice_data(meas: Measurement, lat: ConfocalLattice):
-    """Transients on the lattice, ``(n_x, n_y, n_bins)``, flipped so that both pitches are > 0."""
-    d = meas.grid_data()
+    """Transients on the lattice, ``(n_x, n_y, n_bins)``, x-major with increasing coordinates."""
+    d = meas.data
+    if lat.order is not None:
+        d = jnp.take(d, np.asarray(lat.order), axis=0)
+    d = jnp.reshape(d, lat.shape + (meas.time.n_bins,))
     if lat.flip[0]:
         d = d[::-1]
     if lat.flip[1]:

@@ -78,12 +78,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry import Scan, TimeAxis, VolumeGrid
+from ..lattice import infer_lattice
 from ..measurement import Measurement
 from ._kernels import fast_len, lag_values
 from ._lattice import confocal_lattice, grid_axes_np
 
 __all__ = ["fast_confocal_backproject", "fast_backprojection_applies", "FastBackprojector",
-           "fast_backprojector", "clear_plan_cache", "tensor_axes", "DEFAULT_OVERSAMPLE"]
+           "fast_backprojector", "clear_plan_cache", "tensor_axes", "tensor_lattice",
+           "DEFAULT_OVERSAMPLE"]
 
 DEFAULT_OVERSAMPLE = 1.0
 LATERAL = ("auto", "matmul", "fft")
@@ -99,40 +101,29 @@ _PLANS: collections.OrderedDict = collections.OrderedDict()
 # ---------------------------------------------------------------------------------------------
 # applicability
 # ---------------------------------------------------------------------------------------------
-def tensor_axes(scan: Scan, name: str = "scan"):
-    """``(xs, ys, z_wall)`` of a confocal grid scan whose points are ``(xs[i], ys[j], z_wall)``.
+def tensor_lattice(scan: Scan, name: str = "scan"):
+    """The :class:`nlosjax.lattice.WallLattice` of a confocal scan on a planar wall.
 
-    The axes need not be uniform (a tensor-product grid is enough for ``lateral="matmul"``).
+    The points may be listed in any order and need not be evenly spaced (a tensor-product grid
+    is enough for ``lateral="matmul"``).
 
     Raises
     ------
     ValueError
-        Naming the problem: not confocal, no grid shape, not a tensor-product grid, or a
-        non-planar wall.
+        Naming the problem: not confocal, not a tensor-product grid, or a non-planar wall.
     """
     if not isinstance(scan, Scan):
         raise ValueError(f"{name}: expected a nlosjax.Scan, got {type(scan).__name__}")
     if scan.kind != "confocal":
         raise ValueError(f"{name}: the fast backprojection needs a confocal scan, got "
                          f"{scan.kind!r} (use nlosjax.backproject for non-confocal scans)")
-    gs = scan.grid_shape
-    if gs is None or len(gs) != 2:
-        raise ValueError(f"{name}: the scan was not taken on a regular grid (grid_shape is "
-                         f"{gs!r}; expected (n_x, n_y))")
-    pts = np.asarray(scan.sensor_points, np.float64).reshape(gs[0], gs[1], 3)
-    xs, ys = pts[:, 0, 0], pts[0, :, 1]
-    scale = max(float(np.ptp(xs)), float(np.ptp(ys)), 1e-3)
-    tol = _POS_TOL * scale / max(gs)
-    if (np.max(np.abs(pts[..., 0] - xs[:, None])) > tol
-            or np.max(np.abs(pts[..., 1] - ys[None, :])) > tol):
-        raise ValueError(f"{name}: the scan points are not a grid (x must depend on the first "
-                         "grid index only and y on the second)")
-    z = pts[..., 2]
-    if np.ptp(z) > tol:
-        raise ValueError(f"{name}: the relay wall is not planar: scan points span z = "
-                         f"[{z.min():.4g}, {z.max():.4g}] m (the fast backprojection needs a "
-                         "planar wall z = const; use nlosjax.backproject)")
-    return xs, ys, float(np.mean(z))
+    return infer_lattice(scan.sensor_points, f"{name}.sensor_points")
+
+
+def tensor_axes(scan: Scan, name: str = "scan"):
+    """``(xs, ys, z_wall)`` of a confocal lattice scan (:func:`tensor_lattice`), axes increasing."""
+    wl = tensor_lattice(scan, name)
+    return wl.xs, wl.ys, wl.z_wall
 
 
 def _uniform_ratio(scan_pitch, voxel_pitch, n):
@@ -217,6 +208,8 @@ class FastBackprojector(eqx.Module):
         ``(Re, Im)`` of the ``(n_z, F)`` evaluation of the Fourier series at the voxel depths.
     u_weight : (n_z,) array or None
         Output weight (``u`` with cosines).
+    order : (n_pairs,) int array or None
+        Pair index of each lattice node, x-major (``None``: the pairs already are).
     """
 
     q_ladder: jax.Array
@@ -226,6 +219,7 @@ class FastBackprojector(eqx.Module):
     lat_y: tuple
     depth: tuple
     u_weight: jax.Array | None
+    order: jax.Array | None
     t0: float = eqx.field(static=True)
     bin_width: float = eqx.field(static=True)
     n_bins: int = eqx.field(static=True)
@@ -313,6 +307,8 @@ def _apply(plan: FastBackprojector, data):
     g = _ladder_values(plan, data) * plan.q_weight[None, :]  # (n_pairs, L)
     gh = jnp.fft.rfft(g, axis=-1)  # (n_pairs, F)
     F = gh.shape[-1]
+    if plan.order is not None:
+        gh = gh[plan.order]
     gh = gh.T.reshape(F, n_sx, n_sy)
     if plan.flip[0]:
         gh = gh[:, ::-1]
@@ -366,7 +362,9 @@ def fast_backprojector(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff:
     ValueError
         When the fast path does not apply (the message names the reason).
     """
-    xs, ys, z_w = tensor_axes(scan)
+    wl = tensor_lattice(scan)
+    xs, ys, z_w = wl.xs, wl.ys, wl.z_wall
+    order = None if wl.is_identity else wl.order
     _check_grid(grid, z_w)
     if interp not in ("linear", "nearest"):
         raise ValueError(f"interp: expected 'linear' or 'nearest', got {interp!r}")
@@ -396,13 +394,16 @@ def fast_backprojector(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff:
             raise ValueError(fl)
     t0, w, n_t = float(time.t0), float(time.bin_width), int(time.n_bins)
     lo, hi = np.asarray(grid.lo, np.float64), np.asarray(grid.hi, np.float64)
-    key = (xs.tobytes(), ys.tobytes(), z_w, t0, w, n_t, tuple(lo), tuple(hi), grid.shape,
+    key = (xs.tobytes(), ys.tobytes(), None if order is None else order.tobytes(), z_w, t0, w, n_t, tuple(lo), tuple(hi), grid.shape,
            bool(falloff), interp, bool(cosines), oversample, lateral, str(dt))
     if cache and key in _PLANS:
         _PLANS.move_to_end(key)
         return _PLANS[key]
     plan = _build(xs, ys, z_w, t0, w, n_t, grid, bool(falloff), interp, bool(cosines),
                   oversample, lateral, fl, dt)
+    if order is not None:
+        plan = eqx.tree_at(lambda q: q.order, plan, jnp.asarray(order, jnp.int32),
+                           is_leaf=lambda x: x is None)
     if cache:
         _PLANS[key] = plan
         while len(_PLANS) > _CACHE_MAX:
@@ -501,7 +502,7 @@ def _build(xs, ys, z_w, t0, w, n_t, grid, falloff, interp, cosines, oversample, 
         q_ladder=jnp.asarray(q, dt), q_weight=jnp.asarray(weight, dt),
         bin_centres=jnp.asarray(centres, dt), lat_x=lat_x, lat_y=lat_y,
         depth=(jnp.asarray(e.real, dt), jnp.asarray(e.imag, dt)),
-        u_weight=jnp.asarray(u, dt) if cosines else None, t0=t0, bin_width=w, n_bins=n_t,
+        u_weight=jnp.asarray(u, dt) if cosines else None, order=None, t0=t0, bin_width=w, n_bins=n_t,
         interp=interp, lateral=lateral, scan_shape=(len(xs), len(ys)), vox_shape=grid.shape,
         steps=steps, flip=flip, info=info)
 

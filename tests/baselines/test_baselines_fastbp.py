@@ -145,7 +145,11 @@ def test_predicate(random_meas, point_capture):
     g = nj.Scan.grid((0.0, 0.0), 0.5, (4, 4))
     assert not fast_backprojection_applies(nj.Scan.exhaustive(g, g, grid_shape=(4, 4, 4, 4)),
                                            GRID)
-    assert not fast_backprojection_applies(nj.Scan.confocal(m.scan.sensor_points), GRID)
+    # bare points in any order: the lattice is inferred; jittered points are not one
+    pts = np.asarray(m.scan.sensor_points)
+    assert fast_backprojection_applies(nj.Scan.confocal(pts[::-1]), GRID)
+    jittered = pts + np.random.default_rng(0).uniform(-0.003, 0.003, pts.shape) * [1, 1, 0]
+    assert not fast_backprojection_applies(nj.Scan.confocal(jittered), GRID)
     pts = np.asarray(m.scan.sensor_points).copy()
     pts[:, 2] = 0.01 * pts[:, 0]
     assert not fast_backprojection_applies(nj.Scan.confocal(pts, grid_shape=(16, 16)), GRID)
@@ -163,9 +167,6 @@ def test_bad_input_raises(random_meas):
     five_d = nj.Scan.exhaustive(g, g, grid_shape=(4, 4, 4, 4))
     with pytest.raises(ValueError, match="confocal"):
         fast_confocal_backproject(nj.Measurement(five_d, TIME, np.zeros((256, 130))), GRID)
-    with pytest.raises(ValueError, match="regular grid"):
-        fast_confocal_backproject(
-            nj.Measurement(nj.Scan.confocal(m.scan.sensor_points), TIME, m.data), GRID)
     pts = np.asarray(m.scan.sensor_points).copy()
     pts[:, 2] = 0.01 * pts[:, 0]
     with pytest.raises(ValueError, match="not planar"):
@@ -173,7 +174,7 @@ def test_bad_input_raises(random_meas):
             nj.Measurement(nj.Scan.confocal(pts, grid_shape=(16, 16)), TIME, m.data), GRID)
     pts = np.asarray(m.scan.sensor_points).copy()
     pts[3, 1] += 0.004
-    with pytest.raises(ValueError, match="not a grid"):
+    with pytest.raises(ValueError, match="not a complete lattice"):
         fast_confocal_backproject(
             nj.Measurement(nj.Scan.confocal(pts, grid_shape=(16, 16)), TIME, m.data), GRID)
     for kw, msg in ((dict(interp="cubic"), "interp"), (dict(oversample=0), "oversample"),

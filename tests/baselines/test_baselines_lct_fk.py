@@ -152,11 +152,11 @@ def test_non_confocal_without_nmo_raises(f):
 
 
 @pytest.mark.parametrize("f", [lct, fk])
-def test_non_grid_scan_raises(point_capture, f):
+def test_scan_without_grid_shape_is_inferred(point_capture, f):
     meas, _ = point_capture
-    scan = nj.Scan.confocal(meas.scan.sensor_points)  # no grid_shape
-    with pytest.raises(ValueError, match="regular grid"):
-        f(nj.Measurement(scan, meas.time, meas.data))
+    scan = nj.Scan.confocal(meas.scan.sensor_points)  # bare points: the lattice is inferred
+    got = np.asarray(f(nj.Measurement(scan, meas.time, meas.data)))
+    np.testing.assert_array_equal(got, np.asarray(f(meas)))
 
 
 @pytest.mark.parametrize("f", [lct, fk])
@@ -165,7 +165,7 @@ def test_irregular_lattice_raises(point_capture, f):
     pts = np.asarray(meas.scan.sensor_points).copy()
     pts[5, 0] += 0.003
     scan = nj.Scan.confocal(pts, grid_shape=(24, 24))
-    with pytest.raises(ValueError, match="not a regular lattice"):
+    with pytest.raises(ValueError, match="scan.sensor_points: the 576 points are not a complete"):
         f(nj.Measurement(scan, meas.time, meas.data))
 
 

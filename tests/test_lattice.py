@@ -1,0 +1,96 @@
+"""Lattice inference from the scan points: any order, handedness, float32 rounding."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import nlosjax as nj
+from nlosjax.baselines import confocal_lattice, fast_confocal_backproject, fk, lct
+from nlosjax.lattice import find_lattice, infer_lattice
+
+
+def _grid_points(nx=12, ny=9, x0=-0.3, y0=-0.2, pitch=(0.05, 0.04), z=0.0):
+    xs = x0 + pitch[0] * np.arange(nx)
+    ys = y0 + pitch[1] * np.arange(ny)
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    return np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, z)]), xs, ys
+
+
+@pytest.mark.parametrize("case", ["x-major", "y-major", "shuffled", "mirrored", "float32"])
+def test_lattice_inferred_from_points(case):
+    pts, xs, ys = _grid_points()
+    rng = np.random.default_rng(0)
+    if case == "y-major":
+        pts = pts.reshape(12, 9, 3).transpose(1, 0, 2).reshape(-1, 3)
+    elif case == "shuffled":
+        pts = pts[rng.permutation(len(pts))]
+    elif case == "mirrored":
+        pts = pts.reshape(12, 9, 3)[::-1, ::-1].reshape(-1, 3)
+    elif case == "float32":
+        # linspace in float32 leaves the spacing uneven at the 1e-7 level
+        X, Y = np.meshgrid(np.linspace(10.0, 10.55, 12, dtype=np.float32),
+                           np.linspace(-0.2, 0.12, 9, dtype=np.float32), indexing="ij")
+        pts = np.column_stack([X.ravel(), Y.ravel(), np.zeros(X.size, np.float32)])
+        xs, ys = np.linspace(10.0, 10.55, 12), np.linspace(-0.2, 0.12, 9)
+    wl = infer_lattice(pts)
+    assert wl.shape == (12, 9) and all(wl.uniform)
+    np.testing.assert_allclose(wl.xs, xs, atol=1e-6)
+    np.testing.assert_allclose(wl.ys, ys, atol=1e-6)
+    node = pts[wl.order]  # x-major, both coordinates increasing
+    np.testing.assert_allclose(node[:, 0].reshape(12, 9), np.repeat(wl.xs[:, None], 9, 1),
+                               atol=1e-6)
+    np.testing.assert_allclose(node[:, 1].reshape(12, 9), np.repeat(wl.ys[None], 12, 0),
+                               atol=1e-6)
+    assert wl.is_identity == (case in ("x-major", "float32"))
+
+
+def test_not_a_lattice_says_why():
+    pts, _, _ = _grid_points()
+    rng = np.random.default_rng(1)
+    jit = pts + np.column_stack([rng.uniform(-0.01, 0.01, (len(pts), 2)), np.zeros(len(pts))])
+    with pytest.raises(ValueError, match="scan points: the 108 points are not a complete lattice"):
+        infer_lattice(jit)
+    assert find_lattice(jit) is None
+    with pytest.raises(ValueError, match="not a complete lattice"):
+        infer_lattice(np.concatenate([pts[:-1], pts[:1]]))
+    bent = pts.copy()
+    bent[:, 2] = 0.01 * bent[:, 0] ** 2
+    with pytest.raises(ValueError, match="not planar"):
+        infer_lattice(bent)
+    uneven = pts.copy()
+    uneven[:, 0] = uneven[:, 0] ** 3
+    wl = infer_lattice(uneven)  # a tensor grid, not evenly spaced
+    assert wl.uniform == (False, True)
+    with pytest.raises(ValueError, match="not evenly spaced along x"):
+        confocal_lattice(nj.Scan.confocal(uneven), "scan")
+
+
+def _capture(order):
+    """A confocal capture of one point, its pairs listed in ``order`` (no grid_shape)."""
+    pts, _, _ = _grid_points(16, 16, -0.3, -0.3, (0.04, 0.04))
+    time = nj.TimeAxis(0.0, 0.02, 96)
+    grid = nj.VolumeGrid([-0.32, -0.32, 0.3], [0.32, 0.32, 0.8], (16, 16, 12))
+    alb = np.zeros(grid.shape, np.float32)
+    alb[7, 9, 5] = 1.0
+    scan = nj.Scan.confocal(pts[order].astype(np.float32))
+    data = nj.forward(scan, time, grid, alb)
+    return nj.Measurement(scan, time, data), grid
+
+
+def test_grid_methods_take_bare_points_in_any_order():
+    n = 256
+    ref, grid = _capture(np.arange(n))
+    perm = np.random.default_rng(2).permutation(n)
+    shuf, _ = _capture(perm)
+    assert shuf.scan.grid_shape is None
+    for f in (lct, fk):
+        a = np.asarray(f(ref, grid))
+        b = np.asarray(f(shuf, grid))
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6 * np.abs(a).max())
+    a = np.asarray(fast_confocal_backproject(ref, grid))
+    b = np.asarray(fast_confocal_backproject(shuf, grid))
+    np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6 * np.abs(a).max())
+    # and it is the backprojection of the shuffled capture
+    exact = np.asarray(nj.backproject(shuf, grid, falloff=False, interp="linear"))
+    assert np.linalg.norm(b - exact) < 0.05 * np.linalg.norm(exact)

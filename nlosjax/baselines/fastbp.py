@@ -395,7 +395,8 @@ def fast_backprojector(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff:
     t0, w, n_t = float(time.t0), float(time.bin_width), int(time.n_bins)
     lo, hi = np.asarray(grid.lo, np.float64), np.asarray(grid.hi, np.float64)
     key = (xs.tobytes(), ys.tobytes(), None if order is None else order.tobytes(), z_w,
-           t0, w, n_t, tuple(lo), tuple(hi), grid.shape, bool(falloff), interp, bool(cosines), oversample, lateral, str(dt))
+           t0, w, n_t, tuple(lo), tuple(hi), grid.shape, bool(falloff), interp, bool(cosines),
+           oversample, lateral, str(dt))
     if cache and key in _PLANS:
         _PLANS.move_to_end(key)
         return _PLANS[key]
@@ -503,7 +504,8 @@ def _build(xs, ys, z_w, t0, w, n_t, grid, falloff, interp, cosines, oversample, 
         bin_centres=jnp.asarray(centres, dt), lat_x=lat_x, lat_y=lat_y,
         depth=(jnp.asarray(e.real, dt), jnp.asarray(e.imag, dt)),
         u_weight=jnp.asarray(u, dt) if cosines else None, order=None, t0=t0, bin_width=w,
-        n_bins=n_t,        interp=interp, lateral=lateral, scan_shape=(len(xs), len(ys)), vox_shape=grid.shape,
+        n_bins=n_t, interp=interp, lateral=lateral, scan_shape=(len(xs), len(ys)),
+        vox_shape=grid.shape,
         steps=steps, flip=flip, info=info)
 
 

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._atomic import commit, discard, temp_file, write_bytes_atomic
 from ._errors import TruncatedRecordError
 from ._records import Events, RecordDecoder, RecordFormat, record_format
 
@@ -292,8 +293,8 @@ class PtuWriter:
         res, gres = _check_resolutions(fmt, resolution, global_resolution)
         header, offsets = encode_tags(PTU_MAGIC, _ptu_tags(fmt, res, gres, 0, tags))
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        # nlosjax's one atomic writer: a hidden temporary beside the target, mode 0o666 & ~umask
+        self._tmp = temp_file(self.path, suffix=".ptu.tmp")
         self._fh = open(self._tmp, "wb")  # noqa: SIM115 - closed in close()/abort()
         self._fh.write(header)
         self._count_at = offsets["TTResult_NumberOfRecords"]
@@ -328,15 +329,14 @@ class PtuWriter:
         self._fh.write(struct.pack("<q", self.n_bytes // 4))
         self._fh.close()
         self._fh = None
-        os.replace(self._tmp, self.path)
+        commit(self._tmp, self.path)
 
     def abort(self):
         """Discard the file."""
         if self._fh is not None:
             self._fh.close()
             self._fh = None
-        if self._tmp.exists():
-            self._tmp.unlink()
+        discard(self._tmp)
 
     def __enter__(self):
         return self
@@ -622,20 +622,4 @@ def write_phu(path, counts, resolution, *, tags=None) -> Path:
     start = len(header)
     base["HistResDscr_DataOffset"] = [start + 4 * nb * i for i in range(n)]
     header2, _ = encode_tags(PHU_MAGIC, base)  # same length: the offsets are Int8 values
-    _write_atomic(path, [header2, np.ascontiguousarray(counts, "<u4").tobytes()])
-    return Path(path)
-
-
-def _write_atomic(path, blobs):
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            for b in blobs:
-                fh.write(b)
-        os.replace(tmp, path)
-    except BaseException:
-        if tmp.exists():
-            tmp.unlink()
-        raise
+    return write_bytes_atomic(path, [header2, np.ascontiguousarray(counts, "<u4").tobytes()])

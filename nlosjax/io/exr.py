@@ -22,10 +22,7 @@ from __future__ import annotations
 
 import base64
 import json
-import os
 import re
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -353,7 +350,7 @@ def write_exr(path, measurement: Measurement, *, layout: str = "frames",
     """
     import OpenEXR
 
-    from .atomic import atomic_path
+    from .atomic import atomic_dir, atomic_path
 
     m = measurement
     if not isinstance(m, Measurement):
@@ -394,15 +391,7 @@ def write_exr(path, measurement: Measurement, *, layout: str = "frames",
         return path
     if path.exists() and (not path.is_dir() or any(path.iterdir())):
         raise ValueError(f"path: {path} exists and is not an empty folder")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-    try:
+    with atomic_dir(path) as tmp:
         for i in range(stack.shape[0]):
             OpenEXR.File(header(i), {"Y": stack[i]}).write(str(tmp / f"{layout}_{i:05d}.exr"))
-        if path.exists():
-            path.rmdir()
-        os.replace(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return path

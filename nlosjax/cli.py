@@ -33,9 +33,10 @@ def _reconstruct(args) -> int:
     import numpy as np
 
     import nlosjax as nj
-    from nlosjax.io.atomic import write_hdf5_atomic
+    from nlosjax.io import load_measurement
+    from nlosjax.io.volume import write_reconstruction
 
-    meas = nj.load(args.input)
+    meas = load_measurement(args.input)  # a reconstruction file is refused, by name
     try:
         options = parse_options(args.option)
     except ValueError as exc:
@@ -45,10 +46,8 @@ def _reconstruct(args) -> int:
         grid = nj.VolumeGrid(args.grid[0:3], args.grid[3:6], tuple(int(v) for v in args.grid[6:9]))
     res = nj.reconstruct(meas, grid, method=args.method, **options)
     albedo = np.asarray(res.albedo)
-    attrs = {"lo": np.asarray(res.grid.lo, np.float64), "hi": np.asarray(res.grid.hi, np.float64),
-             "method": args.method, "info": json.dumps(res.info, default=str),
-             "source": str(args.input)}
-    write_hdf5_atomic(args.out, {"albedo": albedo}, attrs)
+    # the one reconstruction writer (nlosjax.io.volume): albedo, lo/hi, method, options, info
+    write_reconstruction(args.out, res, provenance={"source": str(args.input)})
     t = res.info.get("time_total_s", float("nan"))
     print(f"{args.method}: albedo {albedo.shape} -> {args.out} ({t:.2f} s)")
     return 0
@@ -60,7 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("reconstruct", help="reconstruct an albedo volume from a capture file")
     r.add_argument("input", help="capture file (any format nlosjax.load reads)")
     r.add_argument("--method", default="fbp", help="reconstruction method (default: fbp)")
-    r.add_argument("--out", required=True, help="output HDF5 file (dataset 'albedo', attrs lo, hi)")
+    r.add_argument("--out", required=True,
+                   help="output reconstruction HDF5 file (dataset 'albedo', attrs lo, hi, "
+                        "method, options, info; nlosjax.load reads it back)")
     r.add_argument("--grid", type=float, nargs=9, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1",
                                                            "NX", "NY", "NZ"),
                    help="voxel grid bounds (m) and shape; derived from the data when omitted")

@@ -137,6 +137,10 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None, method
     -------
     Reconstruction
     """
+    if isinstance(measurement, Reconstruction):
+        raise ValueError("measurement: expected a nlosjax.Measurement (a capture), got a "
+                         "Reconstruction (an albedo volume, e.g. nlosjax.load of a file that "
+                         "nlosjax.save wrote from a reconstruction); load the capture instead")
     if not isinstance(measurement, Measurement):
         raise ValueError(
             f"measurement: expected a nlosjax.Measurement, got {type(measurement).__name__}"

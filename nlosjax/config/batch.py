@@ -6,9 +6,13 @@ and the runs are executed one after the other. Each run writes, into
 ``DIR/<config name>/<run id>/``:
 
 =====================  ==========================================================================
-``albedo.h5``          the volume: dataset ``albedo`` [x, y, z], attributes ``lo``, ``hi`` (m),
-                       ``method``, ``options`` (JSON), ``run_id`` (as ``nlosjax reconstruct``)
+``albedo.h5``          the volume, a reconstruction file (:mod:`nlosjax.io.volume`, written by
+                       the one writer ``nlosjax reconstruct`` and ``nj.save`` use): dataset
+                       ``albedo`` [x, y, z], attributes ``lo``, ``hi`` (m), ``method``,
+                       ``options`` and ``info`` (JSON), ``run_id``; ``nj.load`` reads it back
 ``mip_xy.png`` ...     maximum-intensity projections x-y (over z), x-z (over y), y-z (over x)
+``depth.png``          depth map: z (m) of the brightest voxel of each x-y column where the MIP
+                       reaches 20 % of its maximum, with a colour bar in cm or m
 ``metrics.json``       scores (simulations: MIP depth errors in m, IoU, MIP PSNR in dB, volume
                        error, Chamfer distance in m; with a reference reconstruction:
                        ``ref_volume_error``, ``ref_mip_psnr``), timings (``time_*_s``: first call
@@ -43,7 +47,6 @@ import dataclasses
 import datetime
 import hashlib
 import json
-import math
 import os
 import platform
 import subprocess
@@ -56,7 +59,8 @@ from typing import Any
 import numpy as np
 
 from .._platform import cpu_model
-from ..io.atomic import atomic_path, write_hdf5_atomic, write_text_atomic
+from ..io._common import to_jsonable as _jsonable
+from ..io.atomic import is_temp_name, write_text_atomic
 from ..progress import progress
 from . import schema as S
 
@@ -64,10 +68,12 @@ __all__ = ["run_batch", "BatchResult", "RunResult", "run_folder", "is_finished",
            "OUTPUT_FILES", "MIP_VIEWS"]
 
 #: the files a run may write; ``result.json`` is always written last
-OUTPUT_FILES = ("albedo.h5", "mip_xy.png", "mip_xz.png", "mip_yz.png", "metrics.json",
-                "provenance.json", "result.json")
+OUTPUT_FILES = ("albedo.h5", "mip_xy.png", "mip_xz.png", "mip_yz.png", "depth.png",
+                "metrics.json", "provenance.json", "result.json")
 #: projection name -> (axis projected over, horizontal axis, vertical axis)
 MIP_VIEWS = {"xy": (2, 0, 1), "xz": (1, 0, 2), "yz": (0, 1, 2)}
+#: ``depth.png`` shows the columns whose MIP reaches this fraction of its maximum
+DEPTH_THRESHOLD = 0.2
 
 
 @dataclasses.dataclass
@@ -124,28 +130,6 @@ class BatchResult:
 # ---------------------------------------------------------------------------------------------
 # small helpers
 # ---------------------------------------------------------------------------------------------
-def _jsonable(v):
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, (bool, np.bool_)):
-        return bool(v)
-    if isinstance(v, (int, np.integer)):
-        return int(v)
-    if isinstance(v, (float, np.floating)):
-        f = float(v)
-        return f if math.isfinite(f) else None
-    if isinstance(v, np.ndarray) or type(v).__module__.startswith(("jax", "jaxlib")):
-        a = np.asarray(v)
-        return _jsonable(a.item() if a.ndim == 0 else a.tolist())
-    if v is None or isinstance(v, str):
-        return v
-    if isinstance(v, Path):
-        return str(v)
-    return repr(v)
-
-
 def _write_json(path: Path, obj) -> None:
     write_text_atomic(path, json.dumps(_jsonable(obj), indent=2, allow_nan=False) + "\n")
 
@@ -184,8 +168,7 @@ def _clean(folder: Path) -> None:
     with contextlib.suppress(FileNotFoundError):
         (folder / "result.json").unlink()
     for p in folder.iterdir():
-        stale_tmp = p.name.startswith(".") and ".tmp" in p.name
-        if p.is_file() and (p.name in OUTPUT_FILES or stale_tmp):
+        if p.is_file() and (p.name in OUTPUT_FILES or is_temp_name(p.name)):
             with contextlib.suppress(FileNotFoundError):
                 p.unlink()
 
@@ -310,7 +293,7 @@ def _prepare_data(run: S.Run) -> _Prepared:
     else:
         cap = data.capture
         path = S.resolve_path(cap.path, run.base_dir, "data.capture.path")
-        meas = io.load(path, format=cap.format, **cap.options)
+        meas = io.load_measurement(path, format=cap.format, **cap.options)
         if cap.downsample > 1:
             meas = io.downsample_grid(meas, cap.downsample)
         if cap.time_binning > 1:
@@ -395,8 +378,7 @@ def _reference(run: S.Run, prepared: _Prepared, grid, out: Path):
     albedo = np.asarray(res.albedo, np.float64)
     if not np.all(np.isfinite(albedo)):
         raise ValueError(f"metrics.reference: {ref.method} returned non-finite voxels")
-    _write_albedo(folder / "albedo.h5", albedo, grid, ref.method, ref.options, "reference",
-                  "float64")
+    _write_albedo(folder / "albedo.h5", res, ref.options, "reference", "float64")
     _write_json(folder / "metrics.json", {"method": ref.method, "options": ref.options,
                                           "info": res.info})
     _write_json(folder / "result.json", {"status": "ok", "files": ["albedo.h5", "metrics.json"],
@@ -407,15 +389,22 @@ def _reference(run: S.Run, prepared: _Prepared, grid, out: Path):
 # ---------------------------------------------------------------------------------------------
 # writing
 # ---------------------------------------------------------------------------------------------
-def _write_albedo(path: Path, albedo, grid, method, options, run_id, dtype):
-    attrs = {"lo": np.asarray(grid.lo, np.float64), "hi": np.asarray(grid.hi, np.float64),
-             "method": method, "options": json.dumps(_jsonable(options)), "run_id": run_id}
-    write_hdf5_atomic(path, {"albedo": np.asarray(albedo, dtype)}, attrs)
+def _write_albedo(path: Path, res, options, run_id: str, dtype) -> None:
+    """``albedo.h5`` through nlosjax's one reconstruction writer; ``options`` stand in for a
+    method that reports none in its info, ``run_id`` is kept as provenance."""
+    from ..io.volume import write_reconstruction
+
+    info = {**res.info, "options": res.info.get("options", options)}
+    write_reconstruction(path, dataclasses.replace(res, info=info), dtype=dtype,
+                         provenance={"run_id": run_id})
 
 
 def _write_mips(folder: Path, albedo, grid, title: str) -> list[str]:
+    """The three MIP images and the depth map (``depth.png``); returns the file names."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+
+    from ..io.figures import save_png, write_depth_png
 
     a = np.maximum(np.asarray(albedo, np.float64), 0.0)
     lo, hi = np.asarray(grid.lo, float), np.asarray(grid.hi, float)
@@ -433,9 +422,10 @@ def _write_mips(folder: Path, albedo, grid, title: str) -> list[str]:
         ax.tick_params(labelsize=7)
         fig.tight_layout()
         name = f"mip_{view}.png"
-        with atomic_path(folder / name, suffix=".png.tmp") as tmp:
-            fig.savefig(tmp, format="png", dpi=100)
+        save_png(fig, folder / name, dpi=100)
         names.append(name)
+    write_depth_png(folder / "depth.png", a, grid, threshold=DEPTH_THRESHOLD, title=title)
+    names.append("depth.png")
     return names
 
 
@@ -496,8 +486,7 @@ def _execute(run: S.Run, folder: Path, ctx: dict) -> dict:
             " (" + ", ".join(f"{k.split('.')[-1]}={S._slug_value(v)}"
                              for k, v in run.params.items()) + ")" if run.params else "")
         if run.config.outputs.albedo:
-            _write_albedo(folder / "albedo.h5", albedo, res.grid, spec.method,
-                          res.info.get("options", spec.options), run.run_id,
+            _write_albedo(folder / "albedo.h5", res, spec.options, run.run_id,
                           run.config.outputs.dtype)
             files.append("albedo.h5")
         if run.config.outputs.mips:

@@ -745,8 +745,8 @@ class Outputs:
     """Files written for every run (metrics, timings and provenance always are)."""
 
     albedo: bool = _doc("albedo.h5: the volume (dataset albedo, attributes lo, hi)", default=True)
-    mips: bool = _doc("mip_xy.png, mip_xz.png, mip_yz.png: maximum-intensity projections",
-                      default=True)
+    mips: bool = _doc("mip_xy.png, mip_xz.png, mip_yz.png: maximum-intensity projections; "
+                      "depth.png: depth map with a colour bar", default=True)
     dtype: Literal["float32", "float64"] = _doc("dtype of the stored volume", default="float32")
 
 

@@ -5,8 +5,8 @@ three depths behind a 0.6 m wall scanned confocally. It is rendered with the thr
 renderer, passed through the SPAD noise model, reconstructed with every method registered in
 :data:`nlosjax.reconstruction.METHODS` on one voxel grid, and scored with the paper's Fig. 5
 depth metrics (mean / median / RMS error of the MIP surface) plus the MIP footprint IoU and
-MIP PSNR. Outputs: ``table.txt`` (the printed table), ``metrics.json``, one MIP image per method
-and ``summary.png``.
+MIP PSNR. Outputs: ``table.txt`` (the printed table), ``metrics.json``, one MIP image and one
+depth map with a colour bar (``depth_<method>.png``) per method, and ``summary.png``.
 """
 
 from __future__ import annotations
@@ -22,7 +22,8 @@ import numpy as np
 from .. import metrics
 from .._platform import cpu_count, cpu_model
 from ..geometry import Scan, TimeAxis, VolumeGrid
-from ..io.atomic import atomic_path, write_text_atomic
+from ..io.atomic import write_text_atomic
+from ..io.figures import save_png, write_depth_png
 from .noise import SpadNoise
 from .render import simulate_measurement
 from .scenes import Scene, letter_s, plane, sphere
@@ -90,6 +91,9 @@ def demo_setup(cfg: DemoConfig = DemoConfig()):
     return demo_scene(), scan, time_axis, grid
 
 
+#: the depth maps show the columns whose MIP reaches this fraction of its maximum
+DEPTH_THRESHOLD = 0.2
+
 # iteration caps that keep the whole demo under two minutes on 2 CPU cores; every other option
 # is the method's default (the table is a quick look, not a converged benchmark)
 DEMO_OPTIONS = {
@@ -145,11 +149,7 @@ def _extent(grid):
 
 
 def _save_png(fig, path):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-
-    FigureCanvasAgg(fig)
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
+    save_png(fig, path, dpi=110)
 
 
 def _plot_mip(ax, img, grid, title):
@@ -170,6 +170,8 @@ def _figures(out: Path, results, gt_occ, grid, gt_depth, mask):
                   f"{r['method']} (MIP)")
         fig.tight_layout()
         _save_png(fig, out / f"mip_{r['method']}.png")
+        write_depth_png(out / f"depth_{r['method']}.png", r["albedo"], r["grid"],
+                        threshold=DEPTH_THRESHOLD, title=r["method"], dpi=110)
     n = len(ok) + 2
     fig = Figure(figsize=(2.6 * n, 5.2))
     ax = fig.add_subplot(2, n, 1)
@@ -295,6 +297,7 @@ def run_demo(out="nlosjax-demo", cfg: DemoConfig = DemoConfig(), methods=None, *
     write_text_atomic(out / "metrics.json", json.dumps(
         {"setup": setup, "rows": rows, "total_s": total}, indent=2, default=float))
     say(table)
-    say(f"wrote {out}/table.txt, metrics.json" + (", summary.png and mip_*.png" if plots else "")
+    say(f"wrote {out}/table.txt, metrics.json"
+        + (", summary.png, mip_*.png and depth_*.png" if plots else "")
         + f" ({total:.1f} s in all)")
     return {"rows": rows, "table": table, "out": out, "setup": setup}

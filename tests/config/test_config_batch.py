@@ -59,9 +59,17 @@ def test_tiny_batch_end_to_end(tmp_path):
             np.testing.assert_allclose(f.attrs["lo"], [-0.3, -0.3, 0.2])
             np.testing.assert_allclose(f.attrs["hi"], [0.3, 0.3, 0.6])
             assert f.attrs["method"] == run.method.method
+        # the one reconstruction writer: nj.load gives the volume back with its grid and run
+        back = nj.load(folder / "albedo.h5")
+        assert isinstance(back, reconstruction.Reconstruction)
+        np.testing.assert_array_equal(back.albedo, albedo)
+        assert back.grid.shape == (8, 8, 8) and back.info["method"] == run.method.method
+        assert back.info["provenance"] == {"run_id": run.run_id}
         for view in ("xy", "xz", "yz"):
             png = (folder / f"mip_{view}.png").read_bytes()
             assert png[:8] == PNG and len(png) > 2000
+        depth = (folder / "depth.png").read_bytes()
+        assert depth[:8] == PNG and len(depth) > 2000
         rec = json.loads((folder / "metrics.json").read_text())
         m = rec["metrics"]
         for k in ("depth_mean", "depth_median", "depth_rmse", "iou", "mip_psnr", "volume_error",

@@ -26,6 +26,7 @@ def test_demo_runs_every_method_and_writes_outputs(tmp_path):
         assert np.isfinite([r["depth_mean"], r["depth_median"], r["depth_rmse"]]).all()
         assert 0 <= r["depth_mean"] <= r["depth_rmse"] + 1e-12  # mean |e| <= RMS e (Jensen)
         assert (tmp_path / "d" / f"mip_{r['method']}.png").stat().st_size > 1000
+        assert (tmp_path / "d" / f"depth_{r['method']}.png").read_bytes()[:4] == b"\x89PNG"
     # backprojection finds the surface of most object columns within a few voxels (2.5 cm)
     bp = next(r for r in out["rows"] if r["method"] == "bp")
     assert bp["depth_median"] < 0.05

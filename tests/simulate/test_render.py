@@ -402,6 +402,7 @@ def test_visibility_occluder_drops_shadowed_points(ray_engine):
         np.testing.assert_allclose(got[p], want, rtol=1e-12, atol=1e-12 * want.max())
         assert got[p].sum() < free[p].sum()
     # render_mesh passes the scene as its own occluder
-    a = np.asarray(sim.render_mesh(scan, time, scene, 5000, visibility=True))
-    b = np.asarray(sim.render_mesh(scan, time, scene, 5000, visibility=False))
+    n = 5000 if ray_engine == "embree" else 1000  # the pure-Python intersector is slow
+    a = np.asarray(sim.render_mesh(scan, time, scene, n, visibility=True))
+    b = np.asarray(sim.render_mesh(scan, time, scene, n, visibility=False))
     assert np.all(a.sum(1) < b.sum(1))

@@ -98,6 +98,11 @@ def test_wiener_tuning_and_gcv_land_near_the_supervised_optimum():
     assert abs(np.log10(float(lam_gcv)) - np.log10(best)) <= 0.5
     err_gcv = float(tuning.scale_invariant_error(G.wiener(b, lam_gcv), gt))
     assert err_gcv <= 1.05 * float(errs.min())
+    # the pooled spectrum gives the exact sums' scores (binning error ~1e-6, float32 sums)
+    exact = np.asarray(tuning.gcv_wiener(G, b, lams, bins=None))
+    np.testing.assert_allclose(np.asarray(scores), exact, rtol=1e-4)
+    coarse = np.asarray(tuning.gcv_wiener(G, b, lams, bins=16))  # 1 decade a class: it shows
+    assert np.max(np.abs(coarse - exact) / exact) > 1e-4
 
 
 def test_calibrate_time_offset_recovers_a_shift():

@@ -1,0 +1,96 @@
+"""The package's layering: the core imports no edge, and no module-level import cycle exists.
+
+Core: the top-level modules of ``nlosjax`` (physics, operators, Gram, kernels, solvers).
+Backends: ``baselines`` (fast confocal, LCT, f-k) and ``distributed`` (sharded). Edges: ``io``,
+``simulate``, ``device``, ``config`` and the command line. The core must never import an edge,
+not even inside a function. It still reaches into the backends in a few places (choosing the
+fast or sharded path inside the core); those are listed in ``BACKEND_HOOKS`` and the test fails
+on any new one, so the list can only shrink as the plan moves the choice above the core.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+PKG = Path(__file__).resolve().parents[1] / "nlosjax"
+EDGES = {"io", "simulate", "device", "config", "cli", "__main__"}
+BACKENDS = {"baselines", "distributed"}
+# (core module, backend package) pairs that exist today (function-level imports)
+BACKEND_HOOKS = {("gram", "baselines"), ("deconv", "baselines"), ("deconv", "distributed"),
+                 ("operators", "distributed")}
+
+
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(PKG.parent).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _imports(path: Path, top_level_only: bool):
+    """``nlosjax.*`` modules imported by ``path`` (resolved relative imports)."""
+    tree = ast.parse(path.read_text(), str(path))
+    pkg = _module_name(path) if path.name == "__init__.py" else _module_name(path).rsplit(".", 1)[0]
+    nodes = tree.body if top_level_only else list(ast.walk(tree))
+    out = set()
+    for node in nodes:
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if a.name.startswith("nlosjax")}
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = pkg.split(".")
+                base = base[:len(base) - (node.level - 1)]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            if mod.startswith("nlosjax"):
+                out.add(mod)
+                # "from . import x" imports the submodule x
+                out |= {f"{mod}.{a.name}" for a in node.names}
+    return out
+
+
+def _core_modules():
+    return [p for p in sorted(PKG.glob("*.py")) if p.stem not in EDGES | {"__init__"}]
+
+
+def test_the_core_imports_no_edge_and_no_new_backend():
+    bad, hooks = [], set()
+    for path in _core_modules():
+        for mod in _imports(path, top_level_only=False):
+            parts = mod.split(".")
+            if len(parts) < 2:
+                continue
+            if parts[1] in EDGES:
+                bad.append(f"{path.name} imports {mod}")
+            elif parts[1] in BACKENDS:
+                hooks.add((path.stem, parts[1]))
+    assert not bad, bad
+    assert hooks <= BACKEND_HOOKS, f"new core -> backend imports: {hooks - BACKEND_HOOKS}"
+
+
+def test_no_module_level_import_cycle():
+    files = {_module_name(p): p for p in PKG.rglob("*.py")}
+    graph = {m: {i for i in _imports(p, top_level_only=True) if i in files and i != m}
+             for m, p in files.items()}
+    # a package importing its own submodules is not a cycle of concern: drop parent -> child
+    graph = {m: {i for i in deps if not i.startswith(m + ".")} for m, deps in graph.items()}
+    state, stack, cycles = {}, [], []
+
+    def visit(m):
+        state[m] = 1
+        stack.append(m)
+        for d in graph[m]:
+            if state.get(d) == 1:
+                cycles.append(stack[stack.index(d):] + [d])
+            elif d not in state:
+                visit(d)
+        stack.pop()
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m)
+    assert not cycles, cycles

@@ -23,14 +23,15 @@ import jax
 import jax.numpy as jnp
 
 from .geometry import VolumeGrid
-from .gram import BOUNDARIES, GramOperator
+from .gram import BOUNDARIES, GramOperator, wiener_floor
 from .kernels import Kernel, analytic_kernel, fitted_kernel, sampled_kernel
 from .linsolve import cg_normal, lsmr
 from .measurement import Measurement
 from .operators import backproject, backproject_data, forward
 from .reconstruction import register_method
 
-__all__ = ["cg_normal", "gram_kernel", "wiener", "gram_cg", "full_cg"]
+__all__ = ["cg_normal", "gram_kernel", "wiener", "wiener_lambda", "lambda_info", "gram_cg",
+           "full_cg"]
 
 
 def _info(d):
@@ -178,16 +179,35 @@ def gram_backprojection(meas: Measurement, grid: VolumeGrid, *, falloff, interp,
 
 
 def wiener_lambda(G: GramOperator, b, snr, timer):
-    """``λ`` of the Wiener filter: ``1/snr``, or chosen by GCV when ``snr == "gcv"``."""
-    if snr == "gcv":
+    """``λ`` of the Wiener filter (relative to ``max|f̂|²``): ``1/snr``, or chosen by GCV when
+    ``snr == "gcv"``.
+
+    ``snr`` must be positive (``inf`` gives ``λ = 0``, which the solve floors at
+    ``eps(dtype)``: :func:`nlosjax.gram.wiener_floor`); zero, negative and NaN raise.
+    """
+    if isinstance(snr, str) and snr == "gcv":
         from .tuning import choose_wiener_lambda
 
         return float(timer("lambda", lambda: choose_wiener_lambda(G, b)[0]))
+    if isinstance(snr, str):
+        raise ValueError(f"snr: expected a positive number or 'gcv', got {snr!r}")
     return 1.0 / _check_positive("snr", snr)
 
 
+def lambda_info(G: GramOperator, lam: float) -> dict:
+    """What ``info`` reports of a Wiener ``λ``: the one used (``lambda``, after the floor of
+    :func:`nlosjax.gram.wiener_floor`), the one asked for, the floor and whether it applied."""
+    floor = wiener_floor(G.kernel_hat.real.dtype)
+    lam = float(lam)
+    return {"lambda": max(lam, floor), "lambda_requested": lam, "lambda_floor": floor,
+            "lambda_floored": lam < floor}
+
+
 def _check_positive(name, v):
-    v = float(v)
+    try:
+        v = float(v)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: expected a positive number, got {v!r}") from exc
     if not v > 0:
         raise ValueError(f"{name}: expected a positive number, got {v}")
     return v
@@ -202,7 +222,10 @@ def _gram_wiener(meas, grid, *, falloff=False, interp="linear", kernel="sampled"
     ``snr``: a number (``λ = 1/snr`` relative to ``max|f̂|²``) or ``"gcv"`` (default): ``λ``
     chosen by generalised cross-validation on the backprojection, no ground truth needed
     (:func:`nlosjax.tuning.choose_wiener_lambda`; a fixed default of 100 left the demo's and
-    the real captures' reconstructions featureless).
+    the real captures' reconstructions featureless). ``snr=inf`` asks for ``λ = 0``: the
+    solve floors ``λ`` at ``eps(dtype)`` (:func:`nlosjax.gram.wiener_floor`), so a kernel
+    with exact spectral zeros still gives a finite volume; ``info`` reports ``lambda`` (used),
+    ``lambda_requested``, ``lambda_floor`` and ``lambda_floored``.
 
     ``boundary``: how the backprojection continues past the volume's faces on the padded FFT
     grid (:meth:`nlosjax.gram.GramOperator.extend`). ``"edge"`` (default): the face values
@@ -231,7 +254,7 @@ def _gram_wiener(meas, grid, *, falloff=False, interp="linear", kernel="sampled"
     rho = timer("deconvolution", wiener, G, b, lam, boundary, taper)
     return rho, {"options": dict(falloff=falloff, interp=interp, kernel=k.method, snr=snr,
                                  boundary=boundary, taper=taper, fast_bp=fast_bp),
-                 "backprojection": path, "lambda": lam,
+                 "backprojection": path, **lambda_info(G, lam),
                  "kernel_info": {kk: v for kk, v in k.info.items() if not isinstance(v, list)}}
 
 

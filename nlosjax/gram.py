@@ -24,7 +24,7 @@ from .geometry import Scan, TimeAxis, VolumeGrid
 from .operators import backproject_data, forward
 
 __all__ = ["depth_power", "depth_weight", "kernel_shape_for", "psf", "GramOperator",
-           "fast_len", "BOUNDARIES"]
+           "fast_len", "BOUNDARIES", "wiener_floor", "wiener_filter", "check_wiener_lambda"]
 
 
 def depth_power(scan: Scan, falloff: bool) -> int:
@@ -156,6 +156,39 @@ def psf(scan: Scan, time: TimeAxis, grid: VolumeGrid, point, *, falloff: bool = 
 
 
 BOUNDARIES = ("zero", "edge", "reflect")
+
+
+def wiener_floor(dtype) -> float:
+    """The smallest relative ``λ`` a Wiener solve uses: ``eps(dtype)`` (float32: 1.19e-7).
+
+    The rule: ``λ`` is relative to ``max|f̂|²`` and the solve divides by
+    ``|f̂|² + max(λ, eps)·max|f̂|²``. So ``snr=inf`` (``λ = 0``) is the least-regularised
+    solve the arithmetic supports, not a division by zero: at an exact spectral zero of the
+    kernel (a two-tap box along an even axis has one at Nyquist) the filter is 0, and nowhere
+    is its gain above ``1 / (2·√eps·max|f̂|)``. Below ``eps`` the relative regulariser is
+    smaller than one rounding unit of the largest ``|f̂|²`` and is lost next to it anyway.
+    """
+    return float(jnp.finfo(dtype).eps)
+
+
+def check_wiener_lambda(lam, name: str = "lam"):
+    """``lam`` itself; raises ``ValueError`` naming ``name`` when it is concrete and negative
+    or NaN (under ``jit``/``grad`` only the floor applies)."""
+    v = V.values(lam)
+    if v is not None and not bool(np.all(v >= 0)):
+        raise ValueError(f"{name}: expected a relative regularisation λ >= 0 (0 and values "
+                         f"below eps(dtype) are floored to eps), got {v}")
+    return lam
+
+
+def wiener_filter(kernel_hat, lam):
+    """``conj(f̂) / (|f̂|² + max(λ, eps)·max|f̂|²)``, the Wiener filter of :func:`wiener_floor`'s
+    rule (0 where the denominator is 0: an all-zero kernel)."""
+    k2 = jnp.abs(kernel_hat) ** 2
+    lam_abs = jnp.maximum(lam, wiener_floor(k2.dtype)) * jnp.max(k2)
+    den = k2 + lam_abs
+    ok = den > 0
+    return jnp.where(ok, jnp.conj(kernel_hat) / jnp.where(ok, den, 1.0), 0.0)
 
 
 def _taper_window(f: int, o: int, n: int, width: float) -> np.ndarray:
@@ -291,8 +324,9 @@ class GramOperator(eqx.Module):
         """Fourier-domain Tikhonov/Wiener solve of ``G ρ = b`` on the padded (circulant) grid.
 
         ``u = argmin ‖C u − b̃‖² + λ‖u‖²`` exactly for the circulant extension ``C`` of the
-        convolution, ``ρ = u / d``; ``λ`` is relative to ``max |f̂|²``. Where ``d`` underflows
-        ``ρ`` is set to 0, never Inf/NaN.
+        convolution, ``ρ = u / d``; ``λ`` is relative to ``max |f̂|²`` and floored at
+        ``eps(dtype)`` (:func:`wiener_floor`: ``λ = 0`` stays finite at exact spectral zeros);
+        a negative or NaN ``λ`` raises. Where ``d`` underflows ``ρ`` is set to 0, never Inf/NaN.
 
         ``b̃`` is ``b`` on the padded grid (:meth:`extend`): ``boundary="zero"`` (default here)
         zero-pads it, which claims that the Gram image is zero outside the volume — it is not
@@ -301,10 +335,9 @@ class GramOperator(eqx.Module):
         smooth taper (``taper``); ``"reflect"`` mirrors them.
         """
         self._check(b, "b")
-        k2 = jnp.abs(self.kernel_hat) ** 2
-        lam_abs = lam * jnp.max(k2)
+        check_wiener_lambda(lam)
         b_pad = self.extend(b, boundary, taper)
-        u_hat = jnp.conj(self.kernel_hat) * jnp.fft.rfftn(b_pad) / (k2 + lam_abs)
+        u_hat = wiener_filter(self.kernel_hat, lam) * jnp.fft.rfftn(b_pad)
         n = self.vol_shape
         u = jnp.fft.irfftn(u_hat, s=self.fft_shape)[:n[0], :n[1], :n[2]]
         w = self.weight[None, None, :]

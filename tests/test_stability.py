@@ -8,6 +8,7 @@ import pytest
 
 import nlosjax as nj
 from nlosjax.gram import GramOperator
+from nlosjax.kernels import Kernel
 from nlosjax.linsolve import lsmr
 from nlosjax.priors import make_prior
 from nlosjax.solvers import ADMM, FISTA, LeastSquares, solve
@@ -56,9 +57,11 @@ def test_kernel_spectrum_with_exact_zeros():
     G = GramOperator(K, (6, 4, 4))
     assert float(jnp.min(jnp.abs(G.kernel_hat))) < 1e-12
     b = G(jnp.asarray(np.random.default_rng(0).random((6, 4, 4))))
-    for lam in (0.0, 1e-12, 1e-3):
-        assert _finite(G.wiener(b, lam)) or lam == 0.0
-    assert _finite(G.wiener(b, 1e-12))
+    for lam in (0.0, 1e-12, 1e-3):  # λ = 0 too: floored at eps(dtype), never 0/0
+        assert _finite(G.wiener(b, lam)), lam
+    for bad in (-1e-3, float("nan")):
+        with pytest.raises(ValueError, match="lam: expected a relative regularisation"):
+            G.wiener(b, bad)
     x, info = lsmr(G, b, b, rtol=1e-8, max_steps=100)
     assert _finite(x) and not bool(info["breakdown"])
     np.testing.assert_allclose(G(x), b, atol=1e-6 * float(jnp.max(jnp.abs(b))))
@@ -128,3 +131,33 @@ def test_5d_scan(method):
     assert _finite(r.albedo)
     idx = np.unravel_index(int(np.argmax(np.asarray(r.albedo))), grid.shape)
     assert max(abs(i - j) for i, j in zip(idx, (3, 5, 2), strict=True)) <= 1
+
+
+def test_gram_wiener_snr_inf_is_floored_and_finite_on_an_exact_spectral_zero():
+    """``snr=inf`` asks for λ = 0; a two-tap box [½, ½] along x, whose padded FFT length is
+    even (6 + 3 − 1 = 8), has |f̂| = 0 exactly at Nyquist, where λ = 0 divided 0 by 0."""
+    scan = nj.Scan.confocal(nj.Scan.grid((0, 0), 0.4, (6, 6)), grid_shape=(6, 6))
+    time = nj.TimeAxis(0.0, 0.01, 80)
+    grid = nj.VolumeGrid([-0.1, -0.1, 0.2], [0.1, 0.1, 0.3], (6, 4, 4))
+    m = _point_measurement(scan, time, grid, (2, 1, 2), dtype=np.float32)
+    box = np.zeros((3, 1, 1), np.float32)
+    box[1:, 0, 0] = 0.5
+    k = Kernel(box, 0, "two-tap box", {})
+    G = k.operator(grid, dtype=jnp.float32)
+    assert G.fft_shape[0] % 2 == 0 and float(jnp.min(jnp.abs(G.kernel_hat))) == 0.0
+    r = nj.reconstruct(m, grid, method="gram-wiener", kernel=k, snr=float("inf"), fast_bp=False)
+    assert r.albedo.dtype == jnp.float32 and _finite(r.albedo)
+    assert float(jnp.max(jnp.abs(r.albedo))) > 0
+    eps = float(jnp.finfo(jnp.float32).eps)
+    assert r.info["lambda_requested"] == 0.0 and r.info["lambda_floored"] is True
+    assert r.info["lambda"] == r.info["lambda_floor"] == eps
+    # the floor is the rule of the solve itself: λ = 0 and λ = eps are the same solve
+    b = nj.backproject(m, grid, falloff=False).astype(jnp.float32)
+    np.testing.assert_array_equal(G.wiener(b, 0.0), G.wiener(b, eps))
+    # and a finite snr above the floor is reported as given
+    r2 = nj.reconstruct(m, grid, method="gram-wiener", kernel=k, snr=1e3, fast_bp=False)
+    assert r2.info["lambda"] == r2.info["lambda_requested"] == 1e-3
+    assert r2.info["lambda_floored"] is False
+    for bad in (0.0, -1.0, float("nan"), "loud"):
+        with pytest.raises(ValueError, match="snr: expected a positive number"):
+            nj.reconstruct(m, grid, method="gram-wiener", kernel=k, snr=bad, fast_bp=False)

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from ..gram import GramOperator
+from ..gram import GramOperator, check_wiener_lambda, wiener_filter
 from ..solvers import ADMM, LeastSquares
 from ..solvers import solve as _solve
 from . import fft as F
@@ -99,13 +99,12 @@ class ShardedGram(GramOperator):
         return self._irfftn(self._rfftn(vol_padded_at_origin) * k)
 
     def wiener(self, b, lam, boundary: str = "zero", taper: float = 0.5):
-        """As :meth:`GramOperator.wiener` (same ``boundary``/``taper``), on the distributed
-        FFT."""
+        """As :meth:`GramOperator.wiener` (same ``boundary``/``taper``, same ``λ`` floor), on
+        the distributed FFT."""
         self._check(b, "b")
-        k2 = jnp.abs(self.kernel_hat) ** 2
-        lam_abs = lam * jnp.max(k2)
+        check_wiener_lambda(lam)
         b_pad = self.extend(b, boundary, taper)
-        u_hat = jnp.conj(self.kernel_hat) * self._rfftn(b_pad) / (k2 + lam_abs)
+        u_hat = wiener_filter(self.kernel_hat, lam) * self._rfftn(b_pad)
         n = self.vol_shape
         u = self._irfftn(u_hat)[:n[0], :n[1], :n[2]]
         w = self.weight[None, None, :]

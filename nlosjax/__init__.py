@@ -24,6 +24,8 @@ _EXPORTS = {
     "reachable_bins": "nlosjax.grids",
     "load": "nlosjax.io",
     "save": "nlosjax.io",
+    "memory_budget": "nlosjax.memory",
+    "MemoryPlanError": "nlosjax.memory",
 }
 
 __all__ = sorted(_EXPORTS)

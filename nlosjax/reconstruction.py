@@ -2,7 +2,8 @@
 
 Methods register themselves with :func:`register_method`; each takes the (time-cropped)
 measurement, the grid and keyword options and returns ``(albedo, info)``. ``reconstruct`` adds
-the grid derivation, the time cropping, the timings and the options used to ``info``.
+the grid derivation, the time cropping, the memory check (:mod:`nlosjax.memory`: a request
+that would not fit is refused before it runs), the timings and the options used to ``info``.
 """
 
 from __future__ import annotations
@@ -20,9 +21,11 @@ from .filters import FILTERS, apply_filter
 from .geometry import VolumeGrid
 from .grids import default_grid, reachable_bins
 from .measurement import Measurement
+from .memory import device_memory_limit, memory_budget, parse_bytes
 from .operators import backproject
 
-__all__ = ["Reconstruction", "reconstruct", "register_method", "METHODS"]
+__all__ = ["Reconstruction", "reconstruct", "register_method", "METHODS", "method_names",
+           "check_method", "method_options"]
 
 METHODS: dict[str, Callable[..., tuple[Any, dict]]] = {}
 
@@ -39,6 +42,35 @@ def _load_methods():
         except ModuleNotFoundError as exc:
             if exc.name != name:
                 raise
+
+
+def method_names() -> list[str]:
+    """The registered methods, sorted (the solver modules imported first)."""
+    _load_methods()
+    return sorted(METHODS)
+
+
+def check_method(method) -> str:
+    """``method`` if it is registered, else a ``ValueError`` naming the valid choices."""
+    names = method_names()
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {', '.join(names)}; got {method!r}")
+    return method
+
+
+def method_options(method) -> set[str]:
+    """The option names method ``method`` takes (``reconstruct``'s own keywords excluded)."""
+    fn = METHODS[check_method(method)]
+    return set(inspect.signature(fn).parameters) - {"meas", "grid", "timer"}
+
+
+def check_options(method, options) -> None:
+    """Raise ``ValueError`` naming the options ``method`` does not take (and those it does)."""
+    accepted = method_options(method)
+    unknown = set(options) - accepted
+    if unknown:
+        raise ValueError(f"options: method {method!r} does not take {sorted(unknown)}; it takes "
+                         f"{sorted(accepted)}")
 
 
 def register_method(name: str):
@@ -112,9 +144,24 @@ def _fbp(meas, grid, *, falloff=False, interp="linear", cosines=False, pair_chun
     return out, {"options": {**opts, "filter": filter, "sigma": sigma}}
 
 
+def _data_devices(data):
+    """``(device, n_shards)`` of the data: where it lives, and over how many devices it is
+    split (1 for an array on one device, a tracer, or a multi-host array)."""
+    try:
+        sharding = data.sharding
+        devices = sharding.device_set
+    except Exception:  # noqa: BLE001 - tracers and foreign arrays: the default device
+        return None, 1
+    if not devices:
+        return None, 1
+    device = next(iter(devices))
+    replicated = getattr(sharding, "is_fully_replicated", True)
+    return device, 1 if replicated else len(devices)
+
+
 def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None, method: str = "fbp",
-                *, crop_time: bool = True, max_shape=(128, 128, 128), **options
-                ) -> Reconstruction:
+                *, crop_time: bool = True, max_shape=(128, 128, 128), memory_limit=None,
+                check_memory: bool = True, **options) -> Reconstruction:
     """Reconstruct an albedo volume from a measurement.
 
     Parameters
@@ -130,26 +177,42 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None, method
         Drop the time bins that no voxel of the grid can reach before reconstructing.
     max_shape : tuple
         Upper bound on the derived grid's shape.
+    memory_limit : int or str, optional
+        Bytes the run may use on its device (``8e9``, ``"8GB"``, ``"512MiB"``); default
+        :func:`nlosjax.memory.device_memory_limit` (``NLOSJAX_DEVICE_MEMORY``, else the
+        device's limit, else the host's memory shared among its devices).
+    check_memory : bool
+        Estimate the run's peak memory first (:func:`nlosjax.memory.memory_budget`: shapes
+        only, no compilation, milliseconds) and refuse it when it exceeds ``memory_limit``.
+        ``False`` skips the check.
     **options
         Method options (``falloff``, ``interp``, ``filter``, ...); unknown ones raise.
 
     Returns
     -------
     Reconstruction
+        ``info["memory"]``: the estimate (``estimate_bytes``, ``limit_bytes``, the peak
+        ``stage``) when the check ran.
+
+    Raises
+    ------
+    nlosjax.memory.MemoryPlanError
+        (a ``ValueError``) when the estimate exceeds the limit, before anything runs; its
+        message names the need, the biggest arrays and the remedies that fit (a smaller
+        grid, pair chunking, fewer bins, sharding over devices); ``.plan`` holds the estimate.
+    ValueError
+        For an unknown method or option, or an invalid value.
     """
     if not isinstance(measurement, Measurement):
         raise ValueError(
             f"measurement: expected a nlosjax.Measurement, got {type(measurement).__name__}"
         )
-    _load_methods()
-    if method not in METHODS:
-        raise ValueError(f"method: expected one of {sorted(METHODS)}, got {method!r}")
-    fn = METHODS[method]
-    accepted = set(inspect.signature(fn).parameters) - {"meas", "grid", "timer"}
-    unknown = set(options) - accepted
-    if unknown:
-        raise ValueError(f"options: method {method!r} does not take {sorted(unknown)}; it takes "
-                         f"{sorted(accepted)}")
+    fn = METHODS[check_method(method)]
+    check_options(method, options)
+    if not isinstance(check_memory, bool):
+        raise ValueError(f"check_memory: expected True or False, got {check_memory!r}")
+    if memory_limit is not None:
+        memory_limit = parse_bytes(memory_limit, "memory_limit")
     timer = _Timer()
     t_start = _time.perf_counter()
     derived = grid is None
@@ -162,9 +225,20 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None, method
         bins = reachable_bins(measurement.scan, measurement.time, grid)
         if bins[1] <= bins[0]:
             raise ValueError("grid: no time bin of the measurement reaches this grid")
-        if bins != (0, measurement.time.n_bins):
-            measurement = measurement.crop_time(*bins)
+    memory = None
+    if check_memory:  # before the crop: that copies the transient
+        device, n_shards = _data_devices(measurement.data)
+        limit = memory_limit if memory_limit is not None else device_memory_limit(device)
+        time_seen = measurement.time.crop(*bins) if bins != (0, measurement.time.n_bins) \
+            else measurement.time
+        memory = memory_budget(measurement.scan, time_seen, grid, method, options,
+                               dtype=measurement.data.dtype, limit=limit, n_shards=n_shards,
+                               held_bins=measurement.time.n_bins,
+                               grid_derived=derived).check().as_info()
+    if bins != (0, measurement.time.n_bins):
+        measurement = measurement.crop_time(*bins)
     albedo, info = fn(measurement, grid, timer=timer, **options)
     info = {"method": method, "grid_derived": derived, "time_bins": bins, **info,
+            **({} if memory is None else {"memory": memory}),
             **timer.times, "time_total_s": _time.perf_counter() - t_start}
     return Reconstruction(albedo=albedo, grid=grid, info=info)

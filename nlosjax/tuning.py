@@ -97,7 +97,9 @@ def gcv_wiener(G: GramOperator, b, lams):
         den = (jnp.sum(w * one_minus_h) / n) ** 2
         return num / den
 
-    return jax.vmap(one)(jnp.asarray(lams))
+    # one λ at a time: vmapped, XLA kept every λ's (1 − h) on the padded grid alive at once
+    # (~50 padded grids for the default 33 λ); mapped, the scores cost ~3 padded grids
+    return jax.lax.map(one, jnp.asarray(lams))
 
 
 def choose_wiener_lambda(G: GramOperator, b, lams=None):

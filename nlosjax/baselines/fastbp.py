@@ -83,7 +83,8 @@ from ._kernels import fast_len, lag_values
 from ._lattice import confocal_lattice, grid_axes_np
 
 __all__ = ["fast_confocal_backproject", "fast_backprojection_applies", "FastBackprojector",
-           "fast_backprojector", "clear_plan_cache", "tensor_axes", "DEFAULT_OVERSAMPLE"]
+           "fast_backprojector", "fast_backprojection_sizes", "clear_plan_cache", "tensor_axes",
+           "DEFAULT_OVERSAMPLE"]
 
 DEFAULT_OVERSAMPLE = 1.0
 LATERAL = ("auto", "matmul", "fft")
@@ -154,12 +155,17 @@ def _check_grid(grid, z_wall):
                          f"of the wall (z = {z_wall:.4g} m)")
 
 
-def _fft_lattice(scan, grid):
-    """Per axis ``(pitch_fine, L_scan, L_vox, offset, flip)`` for ``lateral="fft"``, or a reason."""
-    try:
-        lat = confocal_lattice(scan, "scan")
-    except ValueError as exc:
-        return str(exc)
+def _fft_lattice(scan, grid, lat=None):
+    """Per axis ``(pitch_fine, L_scan, L_vox, offset, flip)`` for ``lateral="fft"``, or a reason.
+
+    ``lat``: the scan's :func:`confocal_lattice` (or the reason it has none), when known."""
+    if lat is None:
+        try:
+            lat = confocal_lattice(scan, "scan")
+        except ValueError as exc:
+            return str(exc)
+    if isinstance(lat, str):
+        return lat
     out = []
     for a, g in enumerate(grid_axes_np(grid)[:2]):
         vp = float(g[1] - g[0]) if len(g) > 1 else lat.pitch[a]
@@ -379,21 +385,12 @@ def fast_backprojector(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff:
     oversample = float(oversample)
     if not (math.isfinite(oversample) and oversample > 0):
         raise ValueError(f"oversample: expected a positive number, got {oversample}")
-    if lateral not in LATERAL:
-        raise ValueError(f"lateral: expected one of {LATERAL}, got {lateral!r}")
     dt = jnp.dtype(jnp.float32 if dtype is None else dtype)
     if not jnp.issubdtype(dt, jnp.floating):
         raise ValueError(f"dtype: expected a floating dtype, got {dt}")
     if dt == jnp.float64 and not jax.config.jax_enable_x64:
         raise ValueError("dtype: float64 needs jax.config.update('jax_enable_x64', True)")
-    if lateral == "auto":
-        big = max(len(xs), len(ys), grid.shape[0], grid.shape[1]) > MATMUL_MAX
-        lateral = "fft" if big and not isinstance(_fft_lattice(scan, grid), str) else "matmul"
-    fl = None
-    if lateral == "fft":
-        fl = _fft_lattice(scan, grid)
-        if isinstance(fl, str):
-            raise ValueError(fl)
+    lateral, fl = _resolve_lateral(scan, grid, xs, ys, lateral)
     t0, w, n_t = float(time.t0), float(time.bin_width), int(time.n_bins)
     lo, hi = np.asarray(grid.lo, np.float64), np.asarray(grid.hi, np.float64)
     key = (xs.tobytes(), ys.tobytes(), z_w, t0, w, n_t, tuple(lo), tuple(hi), grid.shape,
@@ -438,8 +435,8 @@ def _ladder(u, r_min, q_hi, oversample, w):
     return qs, dq, L, qs + dq * np.arange(L), taper
 
 
-def _build(xs, ys, z_w, t0, w, n_t, grid, falloff, interp, cosines, oversample, lateral, fl,
-           dt):
+def _lags(xs, ys, z_w, t0, w, n_t, grid, interp):
+    """Depths ``u``, lateral lags and the ``q`` range of a fast backprojection (host, cheap)."""
     gx, gy, gz = grid_axes_np(grid)
     u = (gz - z_w) ** 2
     q_data = _reach(t0, w, n_t, interp)
@@ -452,6 +449,68 @@ def _build(xs, ys, z_w, t0, w, n_t, grid, falloff, interp, cosines, oversample, 
     s_max = (float(dx2[keep_x].max()) if keep_x.any() else 0.0) + \
         (float(dy2[keep_y].max()) if keep_y.any() else 0.0)
     q_hi = float(u[-1]) + s_max
+    return gz, u, reach2, dx2, dy2, keep_x, keep_y, q_hi
+
+
+def _resolve_lateral(scan, grid, xs, ys, lateral, lat=None):
+    """``(lateral, fft lattice or None)`` for ``lateral`` in :data:`LATERAL`."""
+    if lateral not in LATERAL:
+        raise ValueError(f"lateral: expected one of {LATERAL}, got {lateral!r}")
+    fl = None
+    if lateral == "auto":
+        big = max(len(xs), len(ys), grid.shape[0], grid.shape[1]) > MATMUL_MAX
+        fl = _fft_lattice(scan, grid, lat) if big else None
+        lateral = "fft" if big and not isinstance(fl, str) else "matmul"
+    if lateral == "fft":
+        fl = _fft_lattice(scan, grid, lat) if fl is None else fl
+        if isinstance(fl, str):
+            raise ValueError(fl)
+    return lateral, fl
+
+
+def fast_backprojection_sizes(scan: Scan, time: TimeAxis, grid: VolumeGrid, *,
+                              interp: str = "linear", oversample: float = DEFAULT_OVERSAMPLE,
+                              lateral: str = "auto", scan_axes=None, lattice=None) -> dict:
+    """Sizes of the arrays of :func:`fast_backprojector` without building it (host arithmetic
+    on the axes only; nothing is allocated on the device), for memory estimates.
+
+    ``scan_axes`` (:func:`tensor_axes` of ``scan``) and ``lattice`` (its
+    :func:`~nlosjax.baselines.confocal_lattice`, or the message of the error it raised) may be
+    passed when already known: repeated calls on one scan then skip them.
+
+    Returns
+    -------
+    dict
+        ``ladder_nodes`` (``L``), ``frequencies`` (``F = L/2 + 1``), ``lateral`` (the route
+        ``"auto"`` picks), ``scan_shape`` ``(n_sx, n_sy)`` and ``lattice`` (the padded FFT
+        lengths ``(P_x, P_y)`` of ``lateral="fft"``, else ``None``).
+
+    Raises
+    ------
+    ValueError
+        When the fast path does not apply (as :func:`fast_backprojector`).
+    """
+    xs, ys, z_w = tensor_axes(scan) if scan_axes is None else scan_axes
+    _check_grid(grid, z_w)
+    oversample = float(oversample)
+    if not (math.isfinite(oversample) and oversample > 0):
+        raise ValueError(f"oversample: expected a positive number, got {oversample}")
+    lateral, fl = _resolve_lateral(scan, grid, xs, ys, lateral, lattice)
+    t0, w, n_t = float(time.t0), float(time.bin_width), int(time.n_bins)
+    gz, u, _, _, _, _, _, q_hi = _lags(xs, ys, z_w, t0, w, n_t, grid, interp)
+    L = _ladder(u, float(gz[0] - z_w), q_hi, oversample, w)[2]
+    padded = None
+    if lateral == "fft":
+        axes, lat = fl
+        padded = tuple(fast_len((grid.shape[a] - 1) * lv + 1 + (lat.shape[a] - 1) * ls)
+                       for a, (_, ls, lv, _) in enumerate(axes))
+    return {"ladder_nodes": int(L), "frequencies": int(L // 2 + 1), "lateral": lateral,
+            "scan_shape": (len(xs), len(ys)), "lattice": padded}
+
+
+def _build(xs, ys, z_w, t0, w, n_t, grid, falloff, interp, cosines, oversample, lateral, fl,
+           dt):
+    gz, u, reach2, dx2, dy2, keep_x, keep_y, q_hi = _lags(xs, ys, z_w, t0, w, n_t, grid, interp)
     qs, dq, L, q, taper = _ladder(u, float(gz[0] - z_w), q_hi, oversample, w)
     weight = taper.copy()
     qc = np.clip(q, u[0], None)  # the weights below the first voxel are never read

@@ -7,14 +7,17 @@ the device's limit (``memory_stats()["bytes_limit"]`` on GPUs; on CPU the host m
 among the host's devices; ``NLOSJAX_DEVICE_MEMORY`` overrides both, e.g. ``"8GB"``). A plan
 that does not fit raises :class:`MemoryPlanError`, whose message names the need, the limit and
 a remedy that does fit (a ``voxel_chunk``, a sharding, or a number of devices).
+
+This is the exact (compiled) counterpart of :mod:`nlosjax.memory`, the cheap analytic
+estimate :func:`nlosjax.reconstruct` checks before every run; the two share the limit
+(:func:`~nlosjax.memory.device_memory_limit`), the size parsing and the error
+(:class:`~nlosjax.memory.MemoryPlanError`, raised here with a :class:`MemoryPlan`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import os
-import re
 
 import jax
 import jax.numpy as jnp
@@ -24,60 +27,13 @@ from jax.sharding import PartitionSpec as P
 
 from .. import operators as ops
 from ..geometry import Scan, TimeAxis, VolumeGrid
+from ..memory import MemoryPlanError, device_memory_limit, format_bytes, parse_bytes
 from . import operators as D
 
 __all__ = ["MemoryPlan", "MemoryPlanError", "device_memory_limit", "plan_backproject",
            "plan_forward", "plan_gram", "plan_lct", "plan_fk", "padded_array_bytes",
            "compile_grid_method",
            "format_bytes", "parse_bytes"]
-
-_UNITS = {"": 1, "b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**12,
-          "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40}
-
-
-def parse_bytes(text) -> int:
-    """``"8GB"``, ``"512 MiB"``, ``1e9`` → bytes."""
-    if isinstance(text, int | float):
-        return int(text)
-    m = re.fullmatch(r"\s*([0-9.eE+]+)\s*([A-Za-z]*)\s*", str(text))
-    if not m or m.group(2).lower() not in _UNITS:
-        raise ValueError(f"memory size: expected e.g. '8GB' or '512MiB', got {text!r}")
-    return int(float(m.group(1)) * _UNITS[m.group(2).lower()])
-
-
-def format_bytes(n) -> str:
-    n = float(n)
-    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
-        if abs(n) < 1024 or unit == "TiB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.2f} {unit}"
-        n /= 1024
-    return f"{n:.2f} TiB"  # pragma: no cover
-
-
-def device_memory_limit(device=None) -> int:
-    """Bytes one device may use: ``NLOSJAX_DEVICE_MEMORY``, else the device's ``bytes_limit``,
-    else (CPU) physical memory / number of local devices."""
-    env = os.environ.get("NLOSJAX_DEVICE_MEMORY")
-    if env:
-        return parse_bytes(env)
-    device = jax.local_devices()[0] if device is None else device
-    try:
-        stats = device.memory_stats()
-    except Exception:  # noqa: BLE001 - backends without memory stats raise various errors
-        stats = None
-    if stats and stats.get("bytes_limit"):
-        return int(stats["bytes_limit"])
-    host = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    same = [d for d in jax.local_devices() if d.platform == device.platform]
-    return int(host // max(1, len(same)))
-
-
-class MemoryPlanError(ValueError):
-    """A run would not fit in device memory; ``plan`` holds the :class:`MemoryPlan`."""
-
-    def __init__(self, plan: MemoryPlan):
-        self.plan = plan
-        super().__init__(plan.report())
 
 
 @dataclasses.dataclass(frozen=True)

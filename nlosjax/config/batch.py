@@ -113,12 +113,35 @@ class BatchResult:
         return sum(r.status == "failed" for r in self.runs) + len(self.config_errors)
 
     @property
+    def n_runs_failed(self) -> int:
+        """Runs that failed (configs that did not validate not counted)."""
+        return sum(r.status == "failed" for r in self.runs)
+
+    @property
     def exit_code(self) -> int:
-        """0 when everything ran; else the number of failures (capped at 100); 130 when
-        interrupted."""
+        """The exit status of ``nlosjax run`` (:class:`nlosjax.cli.ExitCode`): 0 when every run
+        finished; 1 (``FAILED``) when any run failed; else 3 (``DATA``) when a config did not
+        validate; 130 when interrupted. How many failed is in :attr:`n_failed` and the
+        summary line, not in the status."""
+        from ..cli import ExitCode
+
         if self.interrupted:
-            return 130
-        return min(self.n_failed, 100)
+            return int(ExitCode.INTERRUPTED)
+        if self.n_runs_failed:
+            return int(ExitCode.FAILED)
+        if self.config_errors:
+            return int(ExitCode.DATA)
+        return int(ExitCode.OK)
+
+    def failure_summary(self) -> str | None:
+        """``"2 of 5 runs failed, 1 config invalid"`` (``None`` when nothing failed)."""
+        parts = []
+        if self.n_runs_failed:
+            parts.append(f"{self.n_runs_failed} of {len(self.runs)} runs failed")
+        if self.config_errors:
+            n = len(self.config_errors)
+            parts.append(f"{n} config{'s' if n > 1 else ''} invalid")
+        return ", ".join(parts) or None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -556,7 +579,7 @@ def _load_all(configs, say):
         except S.ConfigError as exc:
             src = str(getattr(c, "source", None) or c)
             errors.append((src, str(exc)))
-            say(f"config error: {exc}")
+            say.error(f"config error: {exc}")
     return loaded, errors
 
 
@@ -627,20 +650,30 @@ def _write_failed(run: S.Run, folder: Path, stage: str, exc: BaseException,
 
 
 class _Say:
-    """Per-run lines: to ``log``, through the progress bar while one is attached, or printed."""
+    """Per-run lines: to ``log``, through the progress bar while one is attached, or printed;
+    errors (:meth:`error`: failed runs, invalid configs) on standard error, the rest on
+    standard output."""
 
     def __init__(self, quiet: bool, log):
         self.quiet, self.log, self.bar = quiet, log, None
 
-    def __call__(self, text: str) -> None:
+    def __call__(self, text: str, file=None) -> None:
         if self.quiet:
             return
+        file = sys.stdout if file is None else file
         if self.log is not None:
             self.log(text)
         elif self.bar is not None:
-            self.bar.write(text, file=sys.stdout)
+            self.bar.write(text, file=file)
         else:
-            print(text, flush=True)
+            print(text, file=file, flush=True)
+
+    def error(self, text: str) -> None:
+        self(text, file=sys.stderr)
+
+    def run_line(self, rr, text: str) -> None:
+        """The line of one run: on standard error when it failed."""
+        (self.error if rr.status == "failed" else self)(text)
 
 
 def _finish(out: Path, started: str, loaded, config_errors, runs, results, interrupted: bool,
@@ -665,7 +698,7 @@ def _finish(out: Path, started: str, loaded, config_errors, runs, results, inter
         try:
             result.report = write_report(out)
         except Exception as exc:  # the report is a view of the results; they are safe
-            say(f"report failed: {type(exc).__name__}: {exc}")
+            say.error(f"report failed: {type(exc).__name__}: {exc}")
     n_ok = sum(r.status in ("ok", "skipped") for r in results)
     say(f"{n_ok} of {len(runs)} runs finished ({sum(r.status == 'skipped' for r in results)} "
         f"before), {sum(r.status == 'failed' for r in results)} failed"
@@ -699,8 +732,9 @@ def run_batch(configs, out, *, force: bool = False, report: bool = True,
     Returns
     -------
     BatchResult
-        ``exit_code``: 0 when every run finished, else the number of failed runs and invalid
-        configs (at most 100), 130 when interrupted.
+        ``exit_code``: 0 when every run finished, 1 when any run failed, 3 when only configs
+        did not validate, 130 when interrupted (:class:`nlosjax.cli.ExitCode`); ``n_failed``
+        counts them.
 
     See Also
     --------
@@ -728,7 +762,7 @@ def run_batch(configs, out, *, force: bool = False, report: bool = True,
                 continue
             bar.set_postfix_str(run.run_id[:40])
             rr, line = _attempt(run, folder, ctx)
-            say(f"{tag}: {line}")
+            say.run_line(rr, f"{tag}: {line}")
             results.append(rr)
             bar.update()
     except KeyboardInterrupt:

@@ -2,16 +2,22 @@
 
 Registering imports nothing heavy (no JAX); the handlers import the batch machinery.
 
-Exit status of ``nlosjax run``: 0 when every run finished; otherwise the number of runs that
-failed plus the configs that did not validate (capped at 100); 130 when interrupted (Ctrl-C);
-1 when ``--cluster`` cannot be used (scheduler unreachable, output folder not shared), before
-anything ran.
-``nlosjax config check`` exits with the number of configs that did not validate.
+Exit status (:class:`nlosjax.cli.ExitCode`, the table of every sub-command):
+
+* ``nlosjax run``: 0 when every run finished; 1 when any run failed (each failure, and the
+  count, on standard error; the failed runs' ``result.json`` hold the reason, e.g. a memory
+  refusal); 3 when no run failed but a config did not validate; 2 for ``--workers`` without
+  ``--cluster local``; 5 when ``--cluster`` cannot be used (scheduler unreachable, Dask
+  missing, output folder not shared), before anything ran; 130 when interrupted (Ctrl-C).
+* ``nlosjax config check`` (and ``run --dry-run``): 3 when a config does not validate.
+* ``nlosjax config new``: 2 when the file exists (pass ``--force``).
 """
 
 from __future__ import annotations
 
 import sys
+
+from ..cli import ExitCode
 
 
 def _config_new(args) -> int:
@@ -23,8 +29,9 @@ def _config_new(args) -> int:
     try:
         path = write_template(args.path, force=args.force)
     except FileExistsError as exc:
-        print(f"nlosjax config new: {exc}", file=sys.stderr)
-        return 1
+        print(f"nlosjax config new: error: {exc} (pass --force to overwrite it)",
+              file=sys.stderr)
+        return ExitCode.USAGE
     print(f"wrote {path}; run it with: nlosjax run {path} --out runs")
     return 0
 
@@ -38,14 +45,18 @@ def _config_check(args) -> int:
             loaded = load_config(path)
             runs = expand(loaded)
         except ConfigError as exc:
-            print(f"invalid: {exc}", file=sys.stderr)
+            print(f"nlosjax config check: error: invalid: {exc}", file=sys.stderr)
             bad += 1
             continue
         print(f"{path}: ok, experiment {loaded.name!r}, {len(runs)} run(s)")
         if args.verbose:
             for r in runs:
                 print(f"  {r.run_id}")
-    return min(bad, 100)
+    if bad:
+        print(f"nlosjax config check: error: {bad} of {len(args.configs)} config(s) invalid",
+              file=sys.stderr)
+        return ExitCode.DATA
+    return ExitCode.OK
 
 
 def _enable_x64(flag: bool):
@@ -66,33 +77,42 @@ def _run(args) -> int:
             try:
                 runs = expand(load_config(path))
             except ConfigError as exc:
-                print(f"invalid: {exc}", file=sys.stderr)
+                print(f"nlosjax run: error: invalid: {exc}", file=sys.stderr)
                 bad += 1
                 continue
             for r in runs:
                 state = ("finished, would skip" if not args.force and
                          is_finished(run_folder(args.out, r)) else "would run")
                 print(f"{r.name}/{r.run_id}: {state}")
-        return min(bad, 100)
+        return ExitCode.DATA if bad else ExitCode.OK
     common = {"force": args.force, "report": not args.no_report,
               "show_progress": False if args.no_progress else None, "quiet": args.quiet}
     if args.cluster is None:
         if args.workers is not None:
-            print("nlosjax run: --workers needs --cluster local", file=sys.stderr)
-            return 1
-        return run_batch(args.configs, args.out, **common).exit_code
+            print("nlosjax run: error: --workers needs --cluster local", file=sys.stderr)
+            return ExitCode.USAGE
+        return _run_status(run_batch(args.configs, args.out, **common), args.quiet)
     from .cluster import ClusterError, run_batch_cluster
 
     if args.workers is not None and args.cluster != "local":
-        print("nlosjax run: --workers is for --cluster local (the workers of a running "
+        print("nlosjax run: error: --workers is for --cluster local (the workers of a running "
               "scheduler are started with `dask worker`)", file=sys.stderr)
-        return 1
+        return ExitCode.USAGE
     try:
         result = run_batch_cluster(args.configs, args.out, address=args.cluster,
                                    n_workers=args.workers, **common)
     except ClusterError as exc:
-        print(f"nlosjax run: {exc}", file=sys.stderr)
-        return 1
+        print(f"nlosjax run: error: {exc}", file=sys.stderr)
+        return ExitCode.UNAVAILABLE
+    return _run_status(result, args.quiet)
+
+
+def _run_status(result, quiet: bool) -> int:
+    """The batch's exit status, and how many failed on standard error."""
+    summary = result.failure_summary()
+    if summary and not quiet and not result.interrupted:
+        print(f"nlosjax run: error: {summary} (the reasons are in their result.json and in "
+              f"{result.out / 'batch.json'})", file=sys.stderr)
     return result.exit_code
 
 
@@ -126,9 +146,9 @@ def register(subparsers) -> None:
         description="Run every config and sweep point: per run the albedo (HDF5), MIP images "
                     "(x-y, x-z, y-z PNG), metrics and timings (JSON) and provenance, into "
                     "OUT/<config name>/<run id>/. Finished runs are skipped when run again; a "
-                    "run that fails records its error and the others go on. Exit status: the "
-                    "number of failed runs and invalid configs (0: all finished; at most 100), "
-                    "130 when interrupted.")
+                    "run that fails records its error and the others go on. Exit status: 0 "
+                    "all finished, 1 some run failed (how many is printed on stderr), 3 a "
+                    "config did not validate, 130 interrupted (see nlosjax --help).")
     r.add_argument("configs", nargs="+", metavar="CONFIG", help="YAML run config(s)")
     r.add_argument("--out", required=True, help="output folder")
     r.add_argument("--force", action="store_true", help="rerun finished runs too")

@@ -389,7 +389,7 @@ def run_batch_cluster(configs, out, *, address=None, n_workers: int | None = Non
                         B._write_failed(run, folder, "cluster", exc, 0.0)
                     line = f"FAILED on the cluster ({type(exc).__name__}: {exc})"
                 results[i] = rr
-                say(f"[{i + 1}/{len(runs)}] {run.name}/{run.run_id}: {line}")
+                say.run_line(rr, f"[{i + 1}/{len(runs)}] {run.name}/{run.run_id}: {line}")
                 bar.update()
         except KeyboardInterrupt:
             interrupted = True

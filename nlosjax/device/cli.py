@@ -12,6 +12,10 @@ the histograms have ``--bins`` bins of ``--binning`` dtime units from ``--offset
 The capture is written with ``nlosjax.save`` (tal HDF5) when ``nlosjax.io`` provides it, else
 as a plain HDF5 file (datasets ``data`` (n_pairs, n_bins), ``sensor_points``,
 ``laser_points``; attributes ``t0``, ``bin_width``, ``n_bins`` in metres and the provenance).
+
+Exit status (:class:`nlosjax.cli.ExitCode`): 0 complete; 1 stopped by ``--max-seconds`` (the
+incomplete capture is written); 2 conflicting options; 3 a damaged PTU recording; 5 no unit
+(or no libusb) found, or a device error during the acquisition (what arrived is written).
 """
 
 from __future__ import annotations
@@ -177,11 +181,13 @@ def acquire_command(args) -> int:
 
     nx, ny = args.grid
     points = np.asarray(Scan.grid(tuple(args.center), args.width, (nx, ny)))
+    from nlosjax.cli import ExitCode, exit_code_for
+
     try:
         source, unit = _source(args, points)
     except DeviceError as exc:
         print(f"nlosjax acquire: error: {exc}", file=sys.stderr)
-        return 2
+        return exit_code_for(exc)
     n = nx * ny
     hist = Histogrammer(n, args.bins, clock=_clock(args), binning=args.binning,
                         offset=args.offset, channels=args.channel, frames=args.frames)
@@ -215,8 +221,11 @@ def acquire_command(args) -> int:
           f"{args.out} ({how})")
     if err is not None:
         print(f"nlosjax acquire: error: {err}", file=sys.stderr)
-        return 3
+        # a damaged recording is bad input; any other fault is the device's
+        cause = None if err.__cause__ is None else exit_code_for(err.__cause__)
+        return ExitCode.DATA if cause is ExitCode.DATA else ExitCode.UNAVAILABLE
     if not result.complete:
-        print("nlosjax acquire: warning: the scan is incomplete (time limit)", file=sys.stderr)
-        return 4
-    return 0
+        print("nlosjax acquire: error: the scan is incomplete (time limit); the points "
+              "acquired are written", file=sys.stderr)
+        return ExitCode.FAILED
+    return ExitCode.OK

@@ -1,4 +1,6 @@
-"""``nlosjax info FILE``: format, scan pattern, shapes, time axis and wall extent of a capture."""
+"""``nlosjax info FILE [--read KEY=VALUE ...]``: format, scan pattern, shapes, time axis and
+wall extent of a capture (exit status: :class:`nlosjax.cli.ExitCode`; an unreadable file is 3,
+an unknown reader keyword 2)."""
 
 from __future__ import annotations
 
@@ -8,7 +10,7 @@ import json
 def _parse_options(items):
     from ..cli import parse_options  # one KEY=VALUE parser for every sub-command
 
-    return parse_options(items)
+    return parse_options(items, "--read")
 
 
 def format_info(d: dict) -> str:
@@ -35,9 +37,15 @@ def format_info(d: dict) -> str:
 
 
 def _info(args) -> int:
-    from . import describe
+    from ..cli import CLIError
+    from . import FormatError, describe
 
-    d = describe(args.file, **_parse_options(args.option))
+    try:
+        d = describe(args.file, **_parse_options(args.read))
+    except (FormatError, OSError):
+        raise  # a data error (exit status 3)
+    except ValueError as exc:  # a reader keyword the format's reader does not take
+        raise CLIError(f"--read: {exc}") from exc
     if args.json:
         print(json.dumps(d, indent=2, default=str))
     else:
@@ -49,8 +57,10 @@ def register(subparsers) -> None:
     """Add the ``info`` sub-command to ``nlosjax``'s argument parser."""
     p = subparsers.add_parser("info", help="describe a capture file (format, scan, time axis)")
     p.add_argument("file", help="capture file or EXR folder (any format nlosjax.load reads)")
-    p.add_argument("--option", "-o", action="append", metavar="KEY=VALUE",
-                   help="reader keyword, value parsed as JSON when possible (repeatable), "
-                        "e.g. -o bin_width_ps=4")
+    p.add_argument("--read", "--option", "-o", dest="read", action="append",
+                   metavar="KEY=VALUE",
+                   help="reader keyword passed to nlosjax.load, value parsed as JSON when "
+                        "possible (repeatable), e.g. --read bin_width_ps=4 (as nlosjax "
+                        "reconstruct --read; -o/--option are the same)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.set_defaults(func=_info)

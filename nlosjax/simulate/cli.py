@@ -1,10 +1,15 @@
 """``nlosjax demo``: the simulate → reconstruct → score pipeline with an embedded scene.
 
 Registering the sub-command imports nothing heavy; the defaults live in
-:class:`nlosjax.simulate.demo.DemoConfig` (options left out keep them).
+:class:`nlosjax.simulate.demo.DemoConfig` (options left out keep them). Exit status
+(:class:`nlosjax.cli.ExitCode`): 0, or 1 when a method failed (its error is in the table).
 """
 
 from __future__ import annotations
+
+import sys
+
+from ..cli import ExitCode
 
 
 def _demo(args) -> int:
@@ -36,8 +41,14 @@ def _demo(args) -> int:
     cfg = dataclasses.replace(cfg, **changes)
     methods = None if args.methods is None else [m.strip() for m in args.methods.split(",")]
     result = run_demo(args.out, cfg, methods, warm=not args.no_warm, plots=not args.no_plots)
-    # a method that failed is in the table; the exit status says so too
-    return 1 if any("error" in r for r in result["rows"]) else 0
+    # a method that failed is in the table; the exit status (and stderr) say so too
+    failed = [r for r in result["rows"] if "error" in r]
+    if failed:
+        names = ", ".join(str(r.get("method", "?")) for r in failed)
+        print(f"nlosjax demo: error: {len(failed)} of {len(result['rows'])} methods failed "
+              f"({names}); the table has their errors", file=sys.stderr)
+        return ExitCode.FAILED
+    return ExitCode.OK
 
 
 def register(subparsers) -> None:

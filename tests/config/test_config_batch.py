@@ -17,6 +17,7 @@ from config_helpers import TINY, temp_files, write
 
 import nlosjax as nj
 from nlosjax import cli, reconstruction
+from nlosjax.cli import ExitCode
 from nlosjax.config import batch, schema
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -117,9 +118,10 @@ def test_a_failing_run_does_not_stop_the_batch(tmp_path, capsys):
                                  "depth]}}]")
     out = tmp_path / "out"
     rc = cli.main(["run", str(cfg), "--out", str(out)])
-    assert rc == 1  # the exit status counts the failed runs
-    printed = capsys.readouterr().out
-    assert "FAILED" in printed and "2 of 3 runs finished" in printed
+    assert rc == ExitCode.FAILED  # any failed run; how many is printed
+    captured = capsys.readouterr()
+    assert "2 of 3 runs finished" in captured.out and "FAILED" not in captured.out
+    assert "FAILED" in captured.err and "nlosjax run: error: 1 of 3 runs failed" in captured.err
     index = json.loads((out / "batch.json").read_text())
     assert [r["status"] for r in index["runs"]] == ["ok", "failed", "ok"]
     failed = out / index["runs"][1]["folder"]
@@ -131,7 +133,7 @@ def test_a_failing_run_does_not_stop_the_batch(tmp_path, capsys):
     assert "Failed runs" in md and "no-such-filter" in md
     # run again: the failure is retried (and fails again), the finished runs are skipped
     rc = cli.main(["run", str(cfg), "--out", str(out), "--no-report"])
-    assert rc == 1
+    assert rc == ExitCode.FAILED
     index = json.loads((out / "batch.json").read_text())
     assert [r["status"] for r in index["runs"]] == ["skipped", "failed", "skipped"]
 
@@ -142,8 +144,10 @@ def test_an_invalid_config_does_not_stop_the_others(tmp_path, capsys):
     out = tmp_path / "out"
     rc = cli.main(["run", str(bad), str(good), str(tmp_path / "absent.yaml"), "--out",
                    str(out), "--no-report"])
-    assert rc == 2  # two configs did not validate, the valid one ran
-    assert "grid.shap: unknown key" in capsys.readouterr().out
+    assert rc == ExitCode.DATA  # two configs did not validate (no run failed): bad input
+    captured = capsys.readouterr()
+    assert "grid.shap: unknown key" in captured.err and "shap" not in captured.out
+    assert "2 configs invalid" in captured.err
     index = json.loads((out / "batch.json").read_text())
     assert [r["status"] for r in index["runs"]] == ["ok"]
     assert len(index["config_errors"]) == 2
@@ -324,5 +328,6 @@ def test_run_dry_run_and_config_commands(tmp_path, capsys):
     assert cli.main(["config", "check", str(cfg), "-v"]) == 0
     assert "1 run(s)" in capsys.readouterr().out
     bad = write(tmp_path, "methods: [nope]\n", "bad.yaml")
-    assert cli.main(["config", "check", str(bad), str(cfg)]) == 1
+    assert cli.main(["config", "check", str(bad), str(cfg)]) == ExitCode.DATA
     assert "unknown method 'nope'" in capsys.readouterr().err
+    assert cli.main(["run", str(bad), "--out", str(tmp_path / "o"), "--dry-run"]) == ExitCode.DATA

@@ -20,6 +20,7 @@ pytest.importorskip("distributed")  # in the dev extra: this runs in CI
 from config_helpers import TINY, temp_files, write  # noqa: E402
 
 from nlosjax import cli  # noqa: E402
+from nlosjax.cli import ExitCode  # noqa: E402
 from nlosjax.config import batch, cluster, schema  # noqa: E402
 
 #: scored against a reference volume too (one task of its own on the cluster)
@@ -66,7 +67,9 @@ def sweep(tmp_path_factory, client):
 
 def test_cluster_sweep_gives_the_local_results(sweep):
     cfg, root, local, dist = sweep
-    assert local.exit_code == dist.exit_code == 2  # the two bogus runs, recorded not raised
+    # the two bogus runs, recorded not raised: exit status 1 (FAILED), whatever their number
+    assert local.exit_code == dist.exit_code == ExitCode.FAILED
+    assert local.n_failed == dist.n_failed == 2
     assert [(r.run_id, r.status) for r in dist.runs] == [(r.run_id, r.status)
                                                         for r in local.runs]
     assert sorted(r.status for r in dist.runs) == ["failed"] * 2 + ["ok"] * 4
@@ -92,6 +95,9 @@ def test_cluster_sweep_gives_the_local_results(sweep):
         assert cm["metrics"].keys() == lm["metrics"].keys()
         assert "ref_volume_error" in lm["metrics"]
         for k, v in lm["metrics"].items():
+            if v is None:  # not finite (the run that is the reference: MIP PSNR = inf)
+                assert cm["metrics"][k] is None, k
+                continue
             assert cm["metrics"][k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
         assert cm["params"] == lm["params"] and cm["grid"] == lm["grid"]
         prov = json.loads((cf / "provenance.json").read_text())
@@ -132,7 +138,7 @@ def test_a_second_cluster_batch_skips_finished_runs(sweep, client):
     for r in ok:
         if r is not ok[1]:
             assert (r.folder / "result.json").stat().st_mtime_ns == stamps[r.run_id]
-    assert res.exit_code == 2
+    assert res.exit_code == ExitCode.FAILED
 
 
 def test_cli_cluster_local(sweep, capsys):
@@ -150,7 +156,7 @@ def test_cli_cluster_local(sweep, capsys):
         in printed
     index = json.loads((out / "batch.json").read_text())
     assert index["counts"] == {"ok": 0, "skipped": 4, "failed": 0}
-    assert cli.main(["run", str(good), "--out", str(out), "--workers", "2"]) == 1
+    assert cli.main(["run", str(good), "--out", str(out), "--workers", "2"]) == ExitCode.USAGE
     assert "--workers needs --cluster local" in capsys.readouterr().err
 
 
@@ -172,7 +178,7 @@ def test_unreachable_scheduler_is_a_clear_error(tmp_path, capsys):
 
     with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
         rc = cli.main(["run", str(cfg), "--out", str(tmp_path / "out"), "--cluster", address])
-    assert rc == 1
+    assert rc == ExitCode.UNAVAILABLE
     err = capsys.readouterr().err
     assert "cannot reach the Dask scheduler at 'tcp://127.0.0.1:9'" in err and "dask scheduler" \
         in err

@@ -65,7 +65,7 @@ def test_config_new_command(tmp_path, capsys):
     path = tmp_path / "run.yaml"
     assert cli.main(["config", "new", str(path)]) == 0
     assert path.read_text() == template.template()
-    assert cli.main(["config", "new", str(path)]) == 1  # refuses to overwrite
+    assert cli.main(["config", "new", str(path)]) == cli.ExitCode.USAGE  # refuses to overwrite
     assert "--force" in capsys.readouterr().err
     path.write_text("changed")
     assert cli.main(["config", "new", str(path), "--force"]) == 0

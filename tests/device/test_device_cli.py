@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import nlosjax.device as dev
-from nlosjax.cli import build_parser, main
+from nlosjax.cli import ExitCode, build_parser, main
 
 
 def _load(path):
@@ -50,7 +50,7 @@ def test_fault_ends_with_an_error_and_keeps_the_partial_capture(tmp_path, capsys
     out = tmp_path / "part.h5"
     rc = main(["acquire", "--emulate", "--grid", "8", "8", "--photons", "2e4", "--out",
                str(out), "--fault", "unplug@40001", "--quiet"])
-    assert rc == 3
+    assert rc == ExitCode.UNAVAILABLE  # a device fault; what arrived is written
     err = capsys.readouterr().err
     assert "DeviceDisconnectedError" in err and "40001 bytes" in err
     m = _load(out)
@@ -90,7 +90,7 @@ def test_replay_a_ptu_file_from_the_command_line(tmp_path):
 
 def test_conflicting_sources_are_an_error(tmp_path, capsys):
     rc = main(["acquire", "--emulate", "--from-ptu", "x.ptu", "--out", str(tmp_path / "x.h5")])
-    assert rc == 2 and "choose one source" in capsys.readouterr().err
+    assert rc == ExitCode.USAGE and "choose one source" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["acquire", "--emulate"])  # --out is required
 
@@ -99,5 +99,6 @@ def test_missing_unit_is_a_clear_error(tmp_path, capsys):
     # no unit with this id: "not found" (with libusb) or "no libusb found" (without)
     rc = main(["acquire", "--vid", "0x1209", "--pid", "0xfffe", "--out", str(tmp_path / "n.h5")])
     err = capsys.readouterr().err
-    assert rc == 2 and ("no USB time tagger 1209:fffe found" in err or "no libusb" in err)
+    assert rc == ExitCode.UNAVAILABLE
+    assert "no USB time tagger 1209:fffe found" in err or "no libusb" in err
     assert not (tmp_path / "n.h5").exists()

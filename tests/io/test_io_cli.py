@@ -8,7 +8,7 @@ import h5py
 import numpy as np
 import scipy.io
 
-from nlosjax.cli import main
+from nlosjax.cli import ExitCode, main
 from nlosjax.io import describe, save
 
 
@@ -36,9 +36,11 @@ def test_info_json_and_options(tmp_path, capsys):
 def test_info_errors_are_clean(tmp_path, capsys):
     bad = tmp_path / "bad.mat"
     bad.write_bytes(b"not a capture")
-    assert main(["info", str(bad)]) == 2
+    assert main(["info", str(bad)]) == ExitCode.DATA
     err = capsys.readouterr().err
     assert "nlosjax info: error:" in err and str(bad) in err
+    assert main(["info", str(tmp_path / "absent.h5")]) == ExitCode.DATA
+    assert "no such file" in capsys.readouterr().err
 
 
 def test_reconstruct_reads_any_format(tmp_path, make_measurement):

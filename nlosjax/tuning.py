@@ -138,6 +138,7 @@ def _gcv_scores(G, b, lams, bins):
         den = (jnp.sum(W * (lam / (t_w + lam))) / n) ** 2
         return num / den
 
+    # one λ at a time (vmapped, XLA kept every λ's terms alive at once)
     return jax.lax.map(one, lams)
 
 

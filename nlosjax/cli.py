@@ -139,14 +139,13 @@ def parse_options(items, flag: str = "--option") -> dict:
 
 
 def load_capture(path, read_options: dict, command: str = "--read"):
-    """``nlosjax.load(path, **read_options)`` with the command line's error classes: a
-    missing or unreadable file is a data error, an unknown or rejected reader keyword a usage
-    error that names ``command``."""
-    import nlosjax as nj
-    from nlosjax.io import FormatError
+    """``nlosjax.io.load_measurement(path, **read_options)`` with the command line's error
+    classes: a missing or unreadable file, or one that holds no capture (a reconstruction), is a
+    data error; an unknown or rejected reader keyword a usage error that names ``command``."""
+    from nlosjax.io import FormatError, load_measurement
 
     try:
-        return nj.load(path, **read_options)
+        return load_measurement(path, **read_options)
     except (FormatError, OSError):
         raise
     except ValueError as exc:
@@ -192,9 +191,6 @@ def _reconstruct(args) -> int:
             raise CLIError(str(exc)) from exc
     grid = None if args.grid is None else _grid_from_args(args.grid)
     meas = load_capture(args.input, read)
-    if not isinstance(meas, nj.Measurement):
-        raise CLIError(f"{args.input}: expected a capture (a nlosjax.Measurement), got a "
-                       f"{type(meas).__name__}", ExitCode.DATA)
     res = nj.reconstruct(meas, grid, method=args.method, memory_limit=limit,
                          check_memory=not args.no_memory_check, **options)
     albedo = np.asarray(res.albedo)

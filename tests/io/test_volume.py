@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import nlosjax as nj
-from nlosjax.cli import main
+from nlosjax.cli import ExitCode, main
 from nlosjax.io import (
     FormatError,
     describe,
@@ -139,7 +139,7 @@ def test_a_reconstruction_where_a_capture_is_needed(tmp_path, recon, capsys):
         nj.reconstruct(nj.load(p), recon.grid)
     with pytest.raises(FormatError, match="not a capture"):
         describe(p)
-    assert main(["reconstruct", str(p), "--out", str(tmp_path / "o.h5")]) == 2
+    assert main(["reconstruct", str(p), "--out", str(tmp_path / "o.h5")]) == ExitCode.DATA
     err = capsys.readouterr().err
     assert "nlosjax reconstruct: error:" in err and "reconstruction file" in err
     assert not (tmp_path / "o.h5").exists()

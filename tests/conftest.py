@@ -1,4 +1,5 @@
-"""Test-wide settings: float64 on, strict promotion checks, paths to ../shared/data."""
+"""Test-wide settings: float32 (JAX's default, as users run it) unless a test is marked
+``@pytest.mark.float64``; strict promotion checks; paths to ../shared/data."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from pathlib import Path
 import jax
 import pytest
 
-jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_enable_x64", False)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 DATA_DIR = Path(os.environ.get("NLOSJAX_DATA",
@@ -33,3 +34,31 @@ def _kernel_cache(tmp_path_factory):
     """Keep kernel caches written by the tests out of the user's home."""
     os.environ["NLOSJAX_CACHE"] = str(tmp_path_factory.mktemp("nlosjax-cache"))
     yield
+
+
+@pytest.fixture(autouse=True)
+def _precision(request):
+    """float64 for the tests marked ``float64`` only, for that test alone; float32 otherwise.
+
+    The flag is set globally (``jax.config.update``), not with the thread-local
+    ``jax.enable_x64`` context, so that threads a test starts see it too, and
+    ``JAX_ENABLE_X64`` is set for the subprocesses it starts. JAX keys its jit and
+    compilation caches on the flag, so nothing compiled under one mode is reused under the
+    other. Fixtures run before this one (wider scopes, or requested earlier) build their arrays
+    in float32: a float64 test builds its float64 inputs itself.
+    """
+    want = request.node.get_closest_marker("float64") is not None
+    if want == bool(jax.config.jax_enable_x64):
+        yield
+        return
+    old_env = os.environ.get("JAX_ENABLE_X64")
+    jax.config.update("jax_enable_x64", want)
+    os.environ["JAX_ENABLE_X64"] = "1" if want else "0"
+    try:
+        yield
+    finally:
+        jax.config.update("jax_enable_x64", not want)
+        if old_env is None:
+            os.environ.pop("JAX_ENABLE_X64", None)
+        else:
+            os.environ["JAX_ENABLE_X64"] = old_env

@@ -1,4 +1,5 @@
-"""Correctness of the voxel operators A (forward) and Aᵀ (backproject), float64."""
+"""Correctness of the voxel operators A (forward) and Aᵀ (backproject), in float32 (as users run
+them); exactness to rounding level is checked in float64 by the tests marked so."""
 
 from __future__ import annotations
 
@@ -15,6 +16,20 @@ from nlosjax.testing import check_adjoint, operator_pair
 RNG = np.random.default_rng(1234)
 TIME = nj.TimeAxis(0.05, 0.02, 90)
 GRID = nj.VolumeGrid([-0.3, -0.25, 0.15], [0.3, 0.25, 0.7], (6, 5, 7))
+
+EPS32 = float(np.finfo(np.float32).eps)
+# Time quantisation in float32: a path (≤ 1.6 m here) known to a few ulps gives its position on
+# the 2 cm bins, u = (path − t0)/w, to ≈ 2·eps32·1.6/0.02 ≈ 2e-5 bins. Two evaluations of the same
+# path that round differently (other fusion under jit/vmap, other chunking, a dense matrix built
+# in numpy) move up to that fraction of a voxel's weight between neighbouring bins: results are
+# compared to T_QUANT relative to their largest entry (and to a few eps32 per entry).
+T_QUANT = 2 * EPS32 * 1.6 / 0.02
+# <A x, y> and <x, Aᵀ y> for non-negative x, y and weights are sums of positive terms: each term
+# carries ~10 roundings (distances, sqrt, falloff, cosines, triangle weight) and the sums ≤ 20
+# sequential pair steps plus a ~log2(1800) deep tree, so their relative error is ≤ ~40 u = 20 eps32
+# (measured ≤ 2.5 eps32 over 5 draws of every case below); a transposition bug moves whole
+# weights, far above this.
+ADJ32 = 32 * EPS32
 
 
 def _wall(n, width=0.6, bumpy=True, seed=0):
@@ -41,6 +56,13 @@ def make_scan(kind, seed=0):
 KINDS = ["confocal", "exhaustive", "single_laser", "pairs"]
 
 
+def _close32(actual, desired):
+    """Equal up to float32 rounding: a few eps32 per entry, T_QUANT of the largest entry."""
+    actual, desired = np.asarray(actual), np.asarray(desired)
+    np.testing.assert_allclose(actual, desired, rtol=16 * EPS32,
+                               atol=T_QUANT * float(np.abs(desired).max()))
+
+
 @pytest.mark.parametrize("kind,falloff,interp,cosines",
                          list(itertools.product(KINDS, [True, False], ["nearest", "linear"],
                                                 [False, True])))
@@ -49,13 +71,24 @@ def test_adjoint_dot_product(kind, falloff, interp, cosines):
     A, At = operator_pair(scan, TIME, GRID, falloff=falloff, interp=interp, cosines=cosines,
                           pair_chunk=3)
     err = check_adjoint(A, At, GRID.shape, (scan.n_pairs, TIME.n_bins), n_trials=2)
-    assert err <= 1e-10
+    assert err <= ADJ32
+
+
+@pytest.mark.float64  # exact transposes: the dot-product test at float64 rounding level
+@pytest.mark.parametrize("kind", KINDS)
+def test_adjoint_dot_product_exact_in_float64(kind):
+    scan = make_scan(kind)
+    for interp in ("nearest", "linear"):
+        A, At = operator_pair(scan, TIME, GRID, falloff=True, interp=interp, cosines=True,
+                              pair_chunk=3)
+        err = check_adjoint(A, At, GRID.shape, (scan.n_pairs, TIME.n_bins), dtype=jnp.float64)
+        assert err <= 1e-12
 
 
 def test_adjoint_with_voxel_slabs():
     scan = make_scan("exhaustive")
     A, At = operator_pair(scan, TIME, GRID, falloff=True, interp="linear", voxel_chunk=4)
-    assert check_adjoint(A, At, GRID.shape, (scan.n_pairs, TIME.n_bins)) <= 1e-10
+    assert check_adjoint(A, At, GRID.shape, (scan.n_pairs, TIME.n_bins)) <= ADJ32
 
 
 def _one_voxel(ix, iy, iz):
@@ -77,7 +110,8 @@ def test_point_response_nearest_analytic():
         if 0 <= k[p] < TIME.n_bins:
             expected[p, k[p]] = 1.0 / (dl[p] ** 2 * ds[p] ** 2)
     assert (k >= 0).all() and (k < TIME.n_bins).all()  # the test geometry stays inside the axis
-    np.testing.assert_allclose(out, expected, rtol=1e-12, atol=0)
+    # the falloff from float32 points: ~10 roundings in each of the two computations
+    np.testing.assert_allclose(out, expected, rtol=16 * EPS32, atol=0)
 
 
 def test_point_response_off_axis_drops_out():
@@ -96,8 +130,9 @@ def test_linear_weights_sum_to_one_and_centroid_at_path():
     l, s = np.asarray(scan.lasers), np.asarray(scan.sensors)
     path = np.linalg.norm(x - l, axis=1) + np.linalg.norm(x - s, axis=1)
     centers = np.asarray(TIME.centers())
-    np.testing.assert_allclose(out.sum(axis=1), 1.0, rtol=1e-12)
-    np.testing.assert_allclose(out @ centers, path, rtol=1e-12)
+    np.testing.assert_allclose(out.sum(axis=1), 1.0, rtol=4 * EPS32)  # (1 − f) + f
+    # the centroid is the path to T_QUANT bins (2 cm) on paths ≥ 0.5 m
+    np.testing.assert_allclose(out @ centers, path, rtol=T_QUANT * 0.02 / 0.5)
     assert ((out > 0).sum(axis=1) <= 2).all()
 
 
@@ -108,8 +143,11 @@ def test_linear_equals_nearest_on_bin_centres():
     t = nj.TimeAxis(0.6 - 0.005, 0.01, 10)  # path 0.6 at the centre of bin 0
     a = nj.forward(scan, t, grid, np.ones((1, 1, 1)), falloff=True, interp="linear")
     b = nj.forward(scan, t, grid, np.ones((1, 1, 1)), falloff=True, interp="nearest")
-    np.testing.assert_allclose(a, b, atol=1e-12 * float(b.max()))
-    np.testing.assert_allclose(float(a[0, 0]), 1 / 0.3**4, rtol=1e-12)
+    # "on the centre" to float32: (path − t0)/w loses ≈ 2·eps32·0.6/0.01 ≈ 1.4e-5 bins, the
+    # fraction of the weight linear may put in the next bin (measured 5e-7)
+    tol = 2 * EPS32 * 0.6 / 0.01
+    np.testing.assert_allclose(a, b, atol=tol * float(b.max()))
+    np.testing.assert_allclose(float(a[0, 0]), 1 / 0.3**4, rtol=tol)
 
 
 @pytest.mark.parametrize("cosines", [False, True])
@@ -121,7 +159,8 @@ def test_reciprocity(cosines):
     for interp in ("nearest", "linear"):
         fa = nj.forward(a, TIME, GRID, rho, interp=interp, falloff=True, cosines=cosines)
         fb = nj.forward(b, TIME, GRID, rho, interp=interp, falloff=True, cosines=cosines)
-        np.testing.assert_allclose(fa, fb, rtol=1e-12, atol=1e-12 * float(jnp.abs(fa).max()))
+        np.testing.assert_allclose(fa, fb, rtol=16 * EPS32,
+                                   atol=T_QUANT * float(jnp.abs(fa).max()))
 
 
 @pytest.mark.parametrize("interp", ["nearest", "linear"])
@@ -133,10 +172,10 @@ def test_confocal_equals_pairs_with_l_equal_s(interp):
     y = RNG.random((scan.n_pairs, TIME.n_bins))
     for cos in (False, True):
         opts = dict(falloff=True, interp=interp, cosines=cos)
-        np.testing.assert_allclose(nj.forward(scan, TIME, GRID, rho, **opts),
-                                   nj.forward(pairs, TIME, GRID, rho, **opts), rtol=1e-11)
-        np.testing.assert_allclose(nj.backproject_data(scan, TIME, y, GRID, **opts),
-                                   nj.backproject_data(pairs, TIME, y, GRID, **opts), rtol=1e-11)
+        _close32(nj.forward(scan, TIME, GRID, rho, **opts),
+                 nj.forward(pairs, TIME, GRID, rho, **opts))
+        _close32(nj.backproject_data(scan, TIME, y, GRID, **opts),
+                 nj.backproject_data(pairs, TIME, y, GRID, **opts))
 
 
 @pytest.mark.parametrize("interp", ["nearest", "linear"])
@@ -150,10 +189,9 @@ def test_exhaustive_equals_explicit_pairs(interp):
     rho = RNG.random(GRID.shape)
     y = RNG.random((scan.n_pairs, TIME.n_bins))
     opts = dict(falloff=True, interp=interp, cosines=True)
-    np.testing.assert_allclose(nj.forward(scan, TIME, GRID, rho, **opts),
-                               nj.forward(pairs, TIME, GRID, rho, **opts), rtol=1e-11)
-    np.testing.assert_allclose(nj.backproject_data(scan, TIME, y, GRID, **opts),
-                               nj.backproject_data(pairs, TIME, y, GRID, **opts), rtol=1e-11)
+    _close32(nj.forward(scan, TIME, GRID, rho, **opts), nj.forward(pairs, TIME, GRID, rho, **opts))
+    _close32(nj.backproject_data(scan, TIME, y, GRID, **opts),
+             nj.backproject_data(pairs, TIME, y, GRID, **opts))
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -164,13 +202,10 @@ def test_results_independent_of_chunk_sizes(kind):
     ref_f = nj.forward(scan, TIME, GRID, rho, interp="linear", pair_chunk=1)
     ref_b = nj.backproject_data(scan, TIME, y, GRID, interp="linear", pair_chunk=1)
     for pc, vc in [(2, None), (4, 2), (7, 3), (1, 5), (64, 1)]:
-        np.testing.assert_allclose(
-            nj.forward(scan, TIME, GRID, rho, interp="linear", pair_chunk=pc, voxel_chunk=vc),
-            ref_f, rtol=1e-12)
-        np.testing.assert_allclose(
-            nj.backproject_data(scan, TIME, y, GRID, interp="linear", pair_chunk=pc,
-                                voxel_chunk=vc),
-            ref_b, rtol=1e-12)
+        _close32(nj.forward(scan, TIME, GRID, rho, interp="linear", pair_chunk=pc, voxel_chunk=vc),
+                 ref_f)
+        _close32(nj.backproject_data(scan, TIME, y, GRID, interp="linear", pair_chunk=pc,
+                                     voxel_chunk=vc), ref_b)
 
 
 def test_matches_dense_matrix_from_definition():
@@ -196,13 +231,11 @@ def test_matches_dense_matrix_from_definition():
                 M[p, :, v] = w[p, v] * tri
         A = M.reshape(-1, X.shape[0])
         rho = RNG.random(grid.shape)
-        np.testing.assert_allclose(
-            np.asarray(nj.forward(scan, t, grid, rho, interp=interp)).ravel(),
-            A @ rho.ravel(), rtol=1e-11, atol=1e-9)
+        _close32(np.asarray(nj.forward(scan, t, grid, rho, interp=interp)).ravel(),
+                 A @ rho.ravel())
         y = RNG.random((scan.n_pairs, t.n_bins))
-        np.testing.assert_allclose(
-            np.asarray(nj.backproject_data(scan, t, y, grid, interp=interp)).ravel(),
-            A.T @ y.ravel(), rtol=1e-11)
+        _close32(np.asarray(nj.backproject_data(scan, t, y, grid, interp=interp)).ravel(),
+                 A.T @ y.ravel())
 
 
 @pytest.mark.parametrize("kind", ["confocal", "exhaustive"])
@@ -218,7 +251,7 @@ def test_grad_of_least_squares_is_backprojected_residual(kind):
     g = jax.grad(loss)(rho)
     res = nj.forward(scan, TIME, GRID, rho, interp="linear") - i_meas
     expected = nj.backproject_data(scan, TIME, res, GRID, interp="linear")
-    np.testing.assert_allclose(g, expected, rtol=1e-10, atol=1e-10 * float(jnp.abs(g).max()))
+    _close32(g, expected)
 
 
 def _fd(f, x, eps):
@@ -227,6 +260,7 @@ def _fd(f, x, eps):
     return (f(x + eps) - f(x - eps)) / (2 * eps)
 
 
+@pytest.mark.float64  # central differences with 1e-8 steps
 def test_grad_wrt_t0_and_scan_points_matches_finite_differences():
     pts, nrm = _wall(6, seed=7, bumpy=False)
     rho = jnp.asarray(RNG.random(GRID.shape))
@@ -267,9 +301,10 @@ def test_jit_and_vmap():
     f = jax.jit(lambda r: nj.forward(scan, TIME, GRID, r, interp="nearest"))
     batched = jax.vmap(f)(rhos)
     for b in range(3):
-        np.testing.assert_allclose(batched[b], f(rhos[b]), rtol=1e-12)
+        _close32(batched[b], f(rhos[b]))
 
 
+@pytest.mark.float64  # asks for dtype=float64, which needs x64
 def test_dtypes_float32_default_float64_on_request():
     scan = make_scan("confocal")
     rho32 = np.ones(GRID.shape, np.float32)
@@ -306,4 +341,4 @@ def test_operators_and_types_build_inside_jit():
     g_t0, g_pts = jax.grad(loss, argnums=(0, 1))(jnp.asarray(0.05), scan.sensor_points)
     assert np.isfinite(float(g_t0)) and np.all(np.isfinite(np.asarray(g_pts)))
     ref = jnp.sum(nj.forward(scan, TIME, GRID, rho, interp="linear") * y)
-    np.testing.assert_allclose(loss(jnp.asarray(0.05), scan.sensor_points), ref, rtol=1e-12)
+    np.testing.assert_allclose(loss(jnp.asarray(0.05), scan.sensor_points), ref, rtol=T_QUANT)

@@ -32,8 +32,8 @@ def depth_power(scan: Scan, falloff: bool) -> int:
 
     ``AᵀA``: 4 (Proposition 1), 6 for confocal scans (§4.3). ``(A>0)ᵀA``: 2. The paper states
     that the alternative Gram needs no normalisation, but its forward model keeps the falloff:
-    the PSF mass of the discretised ``(A>0)ᵀA`` falls as ``z^-2.1 … z^-2.5`` (measured on a
-    3 m wall, confocal and 5D; ``tests/test_gram.py::test_measured_depth_powers``), and leaving
+    the PSF mass of the discretised ``(A>0)ᵀA`` falls as ``z^-2.0 … z^-2.3`` (measured on a
+    3 m wall, 5D and confocal; ``tests/test_gram.py::test_measured_depth_powers``), and leaving
     it out raises the convolution's relative error from 8 % to 19 % on the test geometry of
     ``test_gram_convolution_against_explicit_gram``. The derivation in :mod:`nlosjax.analytic`
     agrees: for a confocal scan of an infinite wall ``(A>0)ᵀA`` is exactly ``f / z²``, and for

@@ -83,7 +83,10 @@ def cache_dir() -> Path:
 
 def _geometry_key(scan: Scan, time: TimeAxis, grid: VolumeGrid, **options) -> str:
     h = hashlib.sha256()
-    h.update(f"v{_CACHE_VERSION}|{scan.kind}|{time.n_bins}|{grid.shape}".encode())
+    # the computation dtype (the grid's) is part of the key: a float32 kernel must not be
+    # served to a float64 run, nor a float64 one to a float32 run
+    h.update(f"v{_CACHE_VERSION}|{scan.kind}|{time.n_bins}|{grid.shape}|"
+             f"{jnp.dtype(grid.lo.dtype).name}".encode())
     for arr in (scan.laser_points, scan.sensor_points, scan.laser_normals, scan.sensor_normals,
                 time.t0, time.bin_width, grid.lo, grid.hi):
         if arr is not None:

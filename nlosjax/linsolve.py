@@ -17,7 +17,9 @@ def cg_normal(normal_op, rhs, *, rtol=1e-4, max_steps=50, x0=None, preconditione
     CG step ``‖Δx‖`` below ``rtol`` in the normalised solution space (lineax tests both). lineax
     scales its tolerances per element, so the system is first normalised (``rhs/‖rhs‖``,
     ``N/s`` with ``s`` the Rayleigh quotient of ``rhs``) and solved with ``atol = rtol``,
-    ``rtol = 0``: the residual test then reads exactly as above.
+    ``rtol = 0``: the residual test then reads exactly as above. Below ``10·eps`` of the dtype
+    (``1.2e-6`` in float32) CG cannot go: it stops there, and ``converged`` says whether the
+    ``rtol`` asked for was met.
 
     ``preconditioner`` (optional) applies an SPD approximation of ``N⁻¹``; ill-conditioned
     float32 systems (the Gram kernel is strongly low-pass) break CG down without one.
@@ -39,7 +41,13 @@ def cg_normal(normal_op, rhs, *, rtol=1e-4, max_steps=50, x0=None, preconditione
         return normal_op(v) / scale
 
     op = lx.FunctionLinearOperator(op_n, struct, tags=lx.positive_semidefinite_tag)
-    solver = lx.CG(rtol=0.0, atol=rtol, norm=optx.two_norm, max_steps=max_steps)
+    # CG stops at 10 eps of the dtype at the latest: below that the recursive residual still
+    # falls but the true one no longer does, and lineax's periodic residual refresh makes the
+    # iterate drift (float32, cond 180, rtol 1e-10: residual 5e-7 at step 18, 2e-2 after 200
+    # steps). ``converged`` still compares the true residual with the rtol asked for.
+    floor = 10 * float(jnp.finfo(rhs.dtype).eps)
+    solver = lx.CG(rtol=0.0, atol=jnp.maximum(rtol, floor).astype(rhs.dtype),
+                   norm=optx.two_norm, max_steps=max_steps)
     options = {} if x0 is None else {"y0": x0 * scale / bsafe}
     if preconditioner is not None:
         options["preconditioner"] = lx.FunctionLinearOperator(

@@ -1,4 +1,5 @@
-"""Gram PSFs, kernels, the rfftn Gram operator and the P1/P2 solvers (float64)."""
+"""Gram PSFs, kernels, the rfftn Gram operator and the P1/P2 solvers (float32, as users run
+them)."""
 
 from __future__ import annotations
 
@@ -17,16 +18,21 @@ RNG = np.random.default_rng(7)
 SCAN = nj.Scan.confocal(nj.Scan.grid((0.0, 0.0), 1.0, (16, 16)), grid_shape=(16, 16))
 TIME = nj.TimeAxis(0.0, 0.01, 160)
 GRID = nj.VolumeGrid([-0.1, -0.1, 0.4], [0.1, 0.1, 0.6], (6, 6, 5))
+EPS32 = float(np.finfo(np.float32).eps)
+# complex64 FFTs: ≈ eps32·log2(n) relative (to the norm) per transform, n ≈ 1500 here; a
+# convolution or its adjoint takes two transforms and a product: ≲ 25 eps32 (measured ≈ 1 eps32)
+FFT32 = 32 * EPS32
 
 
 def test_gram_operator_is_linear_convolution_with_exact_adjoint():
     K = RNG.random((9, 7, 5))
     w = RNG.random(6) + 0.5
     G = gram.GramOperator(K, (5, 4, 6), weight=w)
-    assert check_adjoint(G, G.adjoint, (5, 4, 6), (5, 4, 6), n_trials=3) <= 1e-12
+    assert check_adjoint(G, G.adjoint, (5, 4, 6), (5, 4, 6), n_trials=3) <= FFT32
     x = RNG.random((5, 4, 6))
     full = convolve(x * w, K, mode="full")
-    np.testing.assert_allclose(G(jnp.asarray(x)), full[4:9, 3:7, 2:8], rtol=1e-11, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(G(jnp.asarray(x))), full[4:9, 3:7, 2:8], rtol=0,
+                               atol=FFT32 * np.abs(full).max())
     assert all(f >= n + k - 1 for f, n, k in zip(G.fft_shape, (5, 4, 6), K.shape, strict=True))
     with pytest.raises(ValueError, match="fft_shape"):
         gram.GramOperator(K, (5, 4, 6), fft_shape=(8, 8, 8))
@@ -67,11 +73,17 @@ def test_psf_is_the_exact_gram_column_and_normalised(falloff):
     assert p.shape == (5, 5, 3)
     # the kernel grid around the centre voxel contains the whole volume at offsets -1..1
     col = M[:, 13].reshape(3, 3, 3)
-    np.testing.assert_allclose(p[1:4, 1:4, :], col, rtol=1e-10)
+    # the point's voxel is built from float64 centres, the volume's from float32 ones: paths
+    # (≤ 2.1 m) differ by a few ulps, i.e. ≈ 2·eps32·2.1/0.01 ≈ 5e-5 of a 1 cm bin, that
+    # fraction of a weight moving between bins (measured 7e-6 per entry)
+    np.testing.assert_allclose(np.asarray(p[1:4, 1:4, :]), col, rtol=16 * EPS32,
+                               atol=2 * EPS32 * 2.1 / 0.01 * np.abs(col).max())
     pn = gram.psf(SCAN, TIME, grid, centers[1, 1, 1], falloff=falloff)
     q = gram.depth_power(SCAN, falloff)
     assert q == (6 if falloff else 2)
-    np.testing.assert_allclose(pn, p * centers[1, 1, 1, 2] ** q, rtol=1e-12)
+    # the same PSF times z^q: q + 1 roundings
+    np.testing.assert_allclose(np.asarray(pn), np.asarray(p) * centers[1, 1, 1, 2] ** q,
+                               rtol=(q + 2) * EPS32)
 
 
 def test_psf_kernel_voxels_behind_wall_are_zero():
@@ -120,9 +132,10 @@ def test_rank1_recovers_an_exact_rank_one_stack():
     a = np.array([1.0, 2.0, 0.5])
     stack = jnp.asarray(a[:, None, None, None] * v[None])
     kern, coef, energy = kernels.rank1(stack)
-    np.testing.assert_allclose(energy, 1.0, rtol=1e-12)
-    np.testing.assert_allclose(np.asarray(coef)[:, None, None, None] * np.asarray(kern), stack,
-                               rtol=1e-10)
+    # float32 eigh of an exactly rank-1 Gram (the gap is the whole spectrum): a few eps32
+    np.testing.assert_allclose(float(energy), 1.0, rtol=16 * EPS32)
+    np.testing.assert_allclose(np.asarray(coef)[:, None, None, None] * np.asarray(kern),
+                               np.asarray(stack), rtol=16 * EPS32)
     np.testing.assert_allclose(np.mean(coef), 1.0)
 
 
@@ -162,7 +175,11 @@ def test_wiener_is_the_exact_circulant_tikhonov_solution():
     bt = np.asarray(G._embed(b)).ravel()
     lam_abs = lam * np.max(np.abs(np.fft.rfftn(Kp)) ** 2)
     ud = np.linalg.solve(C.T @ C + lam_abs * np.eye(N), C.T @ bt).reshape(L)[:4, :4, :3]
-    np.testing.assert_allclose(u, ud, rtol=1e-8, atol=1e-10)
+    # complex64 FFTs (FFT32 of the norm) through the filter conj(K)/(|K|² + λ·max|K|²), whose
+    # gain is at most 1/(2√λ) = 5 times its gain at max|K|: ≤ 5·FFT32 of max|u| (measured
+    # 0.3 eps32 of it)
+    np.testing.assert_allclose(np.asarray(u), ud, rtol=0,
+                               atol=5 * FFT32 * np.abs(ud).max())
 
 
 def test_extend_continues_the_faces_with_a_taper_and_zero_is_the_old_embedding():
@@ -211,9 +228,18 @@ def test_cg_normal_against_dense_solve_and_honest_flag():
     A = RNG.random((30, 12))
     N = A.T @ A
     b = RNG.random(12)
+    # float32 CG stalls at a relative residual ≈ 5e-7 here (cond 180); ask for 1e-5
+    x, info = cg_normal(lambda v: jnp.asarray(N) @ v, jnp.asarray(b), rtol=1e-5, max_steps=200)
+    xs = np.linalg.solve(N, b)
+    assert bool(info["converged"]) and float(info["relative_residual"]) <= 1e-5
+    # forward error ≤ cond(N)·relative residual (plus the rounding of N and b to float32)
+    err = np.linalg.norm(np.asarray(x) - xs) / np.linalg.norm(xs)
+    assert err <= np.linalg.cond(N) * (1e-5 + 4 * EPS32)
+    # a tolerance below float32's reach: CG stops at its floor (10 eps32) instead of drifting
+    # for all max_steps (it reached 2e-2 after 200 steps), and says it did not converge
     x, info = cg_normal(lambda v: jnp.asarray(N) @ v, jnp.asarray(b), rtol=1e-10, max_steps=200)
-    np.testing.assert_allclose(x, np.linalg.solve(N, b), rtol=1e-7)
-    assert bool(info["converged"]) and float(info["relative_residual"]) <= 1e-10
+    assert not bool(info["converged"]) and int(info["iterations"]) < 200
+    assert float(info["relative_residual"]) <= 1e-5
     # too few steps on an ill-conditioned system: the flag says so
     H = np.array([[1.0 / (i + j + 1) for j in range(12)] for i in range(12)])
     _, bad = cg_normal(lambda v: jnp.asarray(H) @ v, jnp.asarray(b), rtol=1e-12, max_steps=3)
@@ -245,8 +271,11 @@ def test_full_cg_matches_dense_least_squares():
         e[v] = 1
         cols.append(np.asarray(nj.forward(SCAN, TIME, grid, e.reshape(grid.shape))).ravel())
     A = np.stack(cols, axis=1)
-    ls = np.linalg.lstsq(A, data.ravel(), rcond=None)[0]
-    np.testing.assert_allclose(np.asarray(x).ravel(), ls, rtol=1e-6)
+    ls = np.linalg.lstsq(A.astype(np.float64), data.ravel().astype(np.float64), rcond=None)[0]
+    # float32 least squares: normwise error ≲ eps32·cond(A)² (residual ≠ 0; LS perturbation
+    # theory), cond(A) ≈ 3 here (measured 1e-7 = eps32)
+    err = np.linalg.norm(np.asarray(x).ravel() - ls) / np.linalg.norm(ls)
+    assert err <= 8 * np.linalg.cond(A) ** 2 * EPS32
     assert bool(info["converged"])
 
 
@@ -315,7 +344,9 @@ def test_measured_depth_powers():
     t = nj.TimeAxis(0.0, 0.01, 300)
     grid = nj.VolumeGrid([-0.1, -0.1, 0.2], [0.1, 0.1, 1.0], (5, 5, 16))
     wall = nj.Scan.grid((0, 0), 3.0, (32, 32))
-    zs = np.array([0.35, 0.55, 0.75])
+    # voxel centres: a point between two centres snaps to either (float32 and float64 chose
+    # differently at 0.55, a 14 % different PSF mass)
+    zs = np.array([0.375, 0.575, 0.775])
     for scan in (nj.Scan.confocal(wall), nj.Scan.exhaustive(wall[::4], wall[1::4])):
         for falloff in (False, True):
             mass = [float(jnp.sum(gram.psf(scan, t, grid, (0, 0, z), falloff=falloff,

@@ -36,8 +36,9 @@ def test_scan_kinds_and_pairs():
     np.testing.assert_array_equal(c.lasers, c.sensors)
     e = nj.Scan.exhaustive(PTS[:2], PTS[2:5])
     assert e.n_pairs == 6 and e.lasers.shape == (6, 3)
-    np.testing.assert_array_equal(e.lasers[3], PTS[1])
-    np.testing.assert_array_equal(e.sensors[3], PTS[2])
+    # the scan stores its points in float32: exactly the float32 values of the inputs
+    np.testing.assert_array_equal(e.lasers[3], np.float32(PTS[1]))
+    np.testing.assert_array_equal(e.sensors[3], np.float32(PTS[2]))
     s = nj.Scan.single_laser(PTS[0], PTS[1:], grid_shape=(11,))
     assert s.kind == "exhaustive" and s.n_pairs == 11
     p = nj.Scan.pairs(PTS[:5], PTS[5:10])

@@ -8,6 +8,10 @@ import pytest
 import nlosjax as nj
 from nlosjax import metrics as M
 
+# voxel-centre depths (≤ 0.6 m) are float32: each is off its decimal value by ≤ 0.3 eps32 m;
+# errors and distances built from a few of them are exact to DEPTH32
+DEPTH32 = 2 * float(np.finfo(np.float32).eps)
+
 
 def _grid():
     # 2 × 2 columns, 4 depth voxels of 0.1 m: centres z = 0.25, 0.35, 0.45, 0.55
@@ -26,13 +30,13 @@ def test_mip_depth_errors_by_hand():
     mask = np.array([[True, True], [True, False]])
     # errors |0.35-0.33|, |0.55-0.40|, |0.25-0.25| = 0.02, 0.15, 0.00
     mean, median, rmse = M.mip_depth_errors(a, g, gt, mask)
-    np.testing.assert_allclose(mean, (0.02 + 0.15 + 0.0) / 3, rtol=1e-12)
-    np.testing.assert_allclose(median, 0.02, rtol=1e-12)
-    np.testing.assert_allclose(rmse, np.sqrt((0.02**2 + 0.15**2) / 3), rtol=1e-12)
+    np.testing.assert_allclose(mean, (0.02 + 0.15 + 0.0) / 3, rtol=0, atol=DEPTH32)
+    np.testing.assert_allclose(median, 0.02, rtol=0, atol=DEPTH32)
+    np.testing.assert_allclose(rmse, np.sqrt((0.02**2 + 0.15**2) / 3), rtol=0, atol=DEPTH32)
     # the mask defaults to the finite ground truth
     np.testing.assert_allclose(M.mip_depth_errors(a, g, gt, None), (mean, median, rmse))
     err = M.depth_error_map(a, g, gt, mask)
-    np.testing.assert_allclose(err[~np.isnan(err)], [0.02, 0.15, 0.0], atol=1e-12)
+    np.testing.assert_allclose(err[~np.isnan(err)], [0.02, 0.15, 0.0], atol=DEPTH32)
     assert np.isnan(err[1, 1])
     depth, peak = M.mip_depth(a, g)
     np.testing.assert_allclose(depth, [[0.35, 0.55], [0.25, 0.45]])
@@ -113,7 +117,7 @@ def test_chamfer_by_hand():
     np.testing.assert_allclose(sorted(map(tuple, pts)), [(0.05, 0.05, 0.35), (0.15, 0.15, 0.45)])
     gt = np.array([[0.05, 0.05, 0.35], [0.15, 0.15, 0.35]])
     # rec→gt: 0 and 0.1; gt→rec: 0 and 0.1 → symmetric mean 0.05
-    np.testing.assert_allclose(M.chamfer_distance(vol, g, gt, 0.5), 0.05, rtol=1e-12)
+    np.testing.assert_allclose(M.chamfer_distance(vol, g, gt, 0.5), 0.05, rtol=0, atol=DEPTH32)
     with pytest.raises(ValueError, match="no positive voxel"):
         M.threshold_points(np.zeros(g.shape), g)
 
@@ -138,6 +142,6 @@ def test_score_collects_everything():
     a[1, 1, 1] = 1.0
     gt = np.array([[0.35, np.nan], [np.nan, 0.35]])
     out = M.score(a, g, gt, reference=a, gt_points=M.threshold_points(a, g))
-    assert out["depth_mean"] == 0 and out["depth_rmse"] == 0
+    assert out["depth_mean"] <= DEPTH32 and out["depth_rmse"] <= DEPTH32
     assert out["iou"] == 1.0 and out["mip_psnr"] == float("inf")
     assert out["volume_error"] < 1e-12 and out["chamfer"] == 0.0

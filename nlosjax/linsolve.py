@@ -10,6 +10,14 @@ import optimistix as optx
 __all__ = ["cg_normal", "lstsq_cg", "lsmr"]
 
 
+def _norm(x):
+    """``‖x‖₂`` without overflow: scaled by ``max|x|`` first (in float32 the squares of entries
+    above ~1.8e19 overflow; ``GᵀG v`` of a falloff Gram reaches 1e28 near the wall)."""
+    m = jnp.max(jnp.abs(x))
+    ms = jnp.where((m > 0) & jnp.isfinite(m), m, 1.0)
+    return jnp.linalg.norm(x / ms) * ms
+
+
 def cg_normal(normal_op, rhs, *, rtol=1e-4, max_steps=50, x0=None, preconditioner=None):
     """Solve ``N x = rhs`` for a symmetric PSD ``normal_op`` with lineax CG.
 
@@ -30,7 +38,7 @@ def cg_normal(normal_op, rhs, *, rtol=1e-4, max_steps=50, x0=None, preconditione
     """
     # everything in normalised units: in float32, rhs·N·rhs overflows for raw photon counts
     tiny = jnp.finfo(rhs.dtype).tiny
-    bnorm = jnp.linalg.norm(rhs)
+    bnorm = _norm(rhs)
     bsafe = jnp.where(bnorm > 0, bnorm, 1.0)
     bhat = rhs / bsafe
     scale = jnp.vdot(bhat, normal_op(bhat))
@@ -98,7 +106,7 @@ def lsmr(A, b, x_like, *, rtol=1e-4, max_steps=50, x0=None):
         x, info = lsmr(A64, b.astype(jnp.float64), x_like.astype(jnp.float64), rtol=rtol,
                        max_steps=max_steps, x0=x64)
         return x.astype(jnp.float32), info
-    bnorm = jnp.linalg.norm(b)
+    bnorm = _norm(b)
     bsafe = jnp.where(bnorm > 0, bnorm, 1.0)
     struct = jax.ShapeDtypeStruct(x_like.shape, x_like.dtype)
     op = lx.FunctionLinearOperator(A, struct)

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 from jaxtyping import Array
 
 from .gram import GramOperator
+from .linsolve import _norm
 from .priors import TV, Prior, Sum
 
 __all__ = ["Solution", "LeastSquares", "FISTA", "ADMM", "MLEM", "solve", "power_iteration",
@@ -107,7 +108,7 @@ def power_iteration(op, shape, dtype, iterations: int = 30, key=None):
     def body(_, vl):
         v, _ = vl
         w = op.adjoint(op(v))
-        n = jnp.linalg.norm(w)
+        n = _norm(w)
         return w / jnp.where(n > 0, n, 1.0), n
 
     _, lam = jax.lax.fori_loop(0, iterations, body, (v, jnp.asarray(0.0, dtype)))

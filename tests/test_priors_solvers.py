@@ -1,4 +1,5 @@
-"""Priors (prox against closed forms / brute force), FISTA and ADMM (float64)."""
+"""Priors (prox against closed forms / brute force), FISTA and ADMM (float32, as users run
+them)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,10 @@ from nlosjax.gram import GramOperator
 from nlosjax.solvers import ADMM, FISTA, MLEM, LeastSquares, solve
 
 RNG = np.random.default_rng(5)
+EPS32 = float(np.finfo(np.float32).eps)
+# stopping rules float32 can meet: the relative change of the iterates does not go below a few
+# eps32 (asked for 1e-12, FISTA and ADMM run all their steps and stay unconverged)
+RTOL32 = 1e-6
 
 
 def _brute_prox(prior, v, t):
@@ -35,9 +40,12 @@ def _brute_prox(prior, v, t):
 def test_gradient_divergence_are_negative_adjoints():
     x = RNG.random((4, 5, 3))
     p = RNG.random((3, 4, 5, 3))
-    lhs = np.vdot(np.asarray(P.gradient3(jnp.asarray(x))), p)
+    g = np.asarray(P.gradient3(jnp.asarray(x)))
+    lhs = np.vdot(g, p)
     rhs = -np.vdot(x, np.asarray(P.divergence3(jnp.asarray(p))))
-    np.testing.assert_allclose(lhs, rhs, rtol=1e-12)
+    # differences of float32 values: each product is rounded to ≈ eps32 of its own size, and
+    # the signed sums cancel (Σ|terms| ≈ 150·|lhs| here), so the bound is on Σ|terms|
+    np.testing.assert_allclose(lhs, rhs, rtol=0, atol=8 * EPS32 * np.vdot(np.abs(g), p))
 
 
 def test_separable_proxes_closed_forms():
@@ -103,14 +111,17 @@ def _delta_gram(shape, weight=None):
     return GramOperator(K, shape, weight)
 
 
-@pytest.mark.parametrize("solver", [FISTA(rtol=1e-12, max_steps=500),
-                                    ADMM(rtol=1e-10, max_steps=3000)])
+@pytest.mark.parametrize("solver", [FISTA(rtol=RTOL32, max_steps=500),
+                                    ADMM(rtol=RTOL32, max_steps=3000)])
 def test_solvers_against_closed_form_soft_threshold(solver):
     G = _delta_gram((6, 5, 4))
     b = jnp.asarray(RNG.normal(size=(6, 5, 4)))
     sol = jax.jit(lambda p: solve(solver, p))(LeastSquares(G, b, P.make_prior(l1=0.3)))
     assert bool(sol.converged)
-    np.testing.assert_allclose(sol.value, np.maximum(np.asarray(b) - 0.3, 0), atol=1e-8)
+    # stopped at a relative change ≤ RTOL32: the error is of that order of max|b| (measured
+    # 0.2·RTOL32 of it)
+    np.testing.assert_allclose(np.asarray(sol.value), np.maximum(np.asarray(b) - 0.3, 0), rtol=0,
+                               atol=4 * RTOL32 * float(jnp.max(jnp.abs(b))))
     hist = np.asarray(sol.objective)[: int(sol.iterations)]
     assert np.all(np.isfinite(hist)) and np.all(np.isnan(np.asarray(sol.objective)[int(
         sol.iterations):]))
@@ -161,8 +172,16 @@ def test_fista_backtracking_matches_power_step():
     G = _delta_gram((4, 4, 3))
     b = jnp.asarray(RNG.normal(size=(4, 4, 3)))
     prob = LeastSquares(G, b, P.make_prior(l1=0.1))
-    a = solve(FISTA(rtol=1e-12, max_steps=300, stepsize="backtracking"), prob)
-    np.testing.assert_allclose(a.value, np.maximum(np.asarray(b) - 0.1, 0), atol=1e-7)
+    a = solve(FISTA(rtol=RTOL32, max_steps=300, stepsize="backtracking"), prob)
+    assert bool(a.converged)
+    exact = np.maximum(np.asarray(b) - 0.1, 0)
+    # jaxopt's sufficient-decrease test compares f(x⁺) with f(y) + ⟨∇f, Δ⟩ + ‖Δ‖²/2t: once
+    # ‖Δ‖² < eps32·f it is decided by the rounding of f, the step jumps between 1/8 and 2
+    # (float32 only; float64 is exact in 2 steps) and the relative-change rule may stop at an
+    # error ~ √(eps32·f*) rather than RTOL32 (measured ≤ 0.064·√(eps32·f*) over 30 draws)
+    f_star = float(prob.objective(jnp.asarray(exact, jnp.float32)))
+    np.testing.assert_allclose(np.asarray(a.value), exact, rtol=0,
+                               atol=0.5 * np.sqrt(EPS32 * f_star))
 
 
 def test_admm_rejects_non_gram_operator():
@@ -182,7 +201,8 @@ def test_mlem_poisson_against_closed_form():
     counts = jnp.asarray(RNG.poisson(20.0, size=(4, 3, 2)).astype(float)) + 1.0
     prob = PoissonProblem(G, counts, jnp.asarray(0.5), P.make_prior(nonneg=True))
     sol = solve(MLEM(rtol=1e-12, max_steps=200), prob, jnp.ones((4, 3, 2)))
-    np.testing.assert_allclose(sol.value, np.asarray(counts) - 0.5, rtol=1e-8)
+    # the fixed point to float32 rounding: a few eps32 (measured 1.5 eps32)
+    np.testing.assert_allclose(np.asarray(sol.value), np.asarray(counts) - 0.5, rtol=8 * EPS32)
     # with L1 (one-step-late is exact for the identity): x = i/(1 + λ) − dark
     prob = PoissonProblem(G, counts, jnp.asarray(0.5), P.make_prior(nonneg=True, l1=0.25))
     sol = solve(MLEM(rtol=1e-13, max_steps=2000), prob, jnp.ones((4, 3, 2)))

@@ -12,6 +12,7 @@ from nlosjax.grids import default_grid, reachable_bins
 SCAN = nj.Scan.confocal(nj.Scan.grid((0.0, 0.0), 0.6, (12, 12)), grid_shape=(12, 12))
 TIME = nj.TimeAxis(0.0, 0.01, 160)
 GRID = nj.VolumeGrid([-0.3, -0.3, 0.2], [0.3, 0.3, 0.6], (12, 12, 16))
+EPS32 = float(np.finfo(np.float32).eps)
 
 
 def _point_scene(ix=5, iy=7, iz=9, time=TIME, grid=GRID):
@@ -51,7 +52,11 @@ def test_time_cropping_changes_nothing_but_the_work():
     a = nj.reconstruct(m, GRID, method="bp", crop_time=True)
     b = nj.reconstruct(m, GRID, method="bp", crop_time=False)
     assert a.info["time_bins"] == (start, stop)
-    np.testing.assert_allclose(a.albedo, b.albedo, rtol=1e-12)
+    # the cropped axis starts at t0 + start·w, rounded in float32: bin positions of paths
+    # (≤ 1.5 m, 1 cm bins) move by ≲ 2·eps32·1.5/0.01 ≈ 4e-5 bins, that fraction of a weight
+    # between neighbouring bins (measured 1e-5 of the largest voxel)
+    a, b = np.asarray(a.albedo), np.asarray(b.albedo)
+    np.testing.assert_allclose(a, b, rtol=0, atol=2 * EPS32 * 1.5 / 0.01 * np.abs(b).max())
 
 
 def test_reachable_bins_bound_is_conservative():

@@ -32,10 +32,12 @@ def _problem():
 
 def test_scale_invariant_error():
     gt = jnp.asarray(RNG.random((3, 3, 3)))
-    assert float(tuning.scale_invariant_error(3.0 * gt, gt)) < 1e-20
+    # a squared relative error: the float32 rounding of 3·gt and of the fitted scale, squared
+    assert float(tuning.scale_invariant_error(3.0 * gt, gt)) < (4 * np.finfo(np.float32).eps) ** 2
     assert float(tuning.scale_invariant_error(jnp.zeros_like(gt), gt)) == pytest.approx(1.0)
 
 
+@pytest.mark.float64  # central differences (step 1e-5) of solutions converged to 1e-12
 @pytest.mark.parametrize("mode", ["unrolled", "implicit"])
 def test_hypergradient_matches_finite_differences(mode):
     G, b, gt = _problem()
@@ -58,6 +60,7 @@ def test_hypergradient_matches_finite_differences(mode):
     np.testing.assert_allclose(float(g["l1"]), fd, rtol=2e-3, atol=1e-6)
 
 
+@pytest.mark.float64  # central differences with a 1e-8 step
 def test_unrolled_admm_gradient_for_tv_matches_finite_differences():
     G, b, gt = _problem()
 

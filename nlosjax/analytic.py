@@ -230,9 +230,14 @@ def wall_sample_area(points, name: str = "scan points") -> float:
     a complete evenly spaced ``n_x × n_y`` lattice (Assumption 2 needs a sampling density; pass
     ``sample_area=`` explicitly for other layouts).
     """
-    p = np.asarray(points, np.float64)
+    src = np.asarray(points)
+    p = src.astype(np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
         raise ValueError(f"{name}: expected (n, 3) points, got shape {p.shape}")
+    # points stored in float32 (the default) are lattice points rounded to ±½ ulp: the pitch
+    # check allows that rounding, not only 1e-6 of the pitch (a 4 m wall of 96 × 96 points in
+    # float32 varies its pitch by 2.4e-7 m, 6e-6 of it)
+    eps = float(np.finfo(src.dtype).eps) if np.issubdtype(src.dtype, np.floating) else 0.0
     if np.max(np.abs(p[:, 2])) > 1e-9:
         raise ValueError(f"{name}: the analytic kernel assumes the wall in the plane z = 0 "
                          f"(z ranges over [{p[:, 2].min():.4g}, {p[:, 2].max():.4g}] m)")
@@ -243,7 +248,7 @@ def wall_sample_area(points, name: str = "scan points") -> float:
             raise ValueError(f"{name}: a single {label} coordinate: not a 2-D wall lattice; "
                              "pass sample_area= (m² per point)")
         step = np.diff(u)
-        if np.ptp(step) > 1e-6 * max(step.mean(), 1e-12):
+        if np.ptp(step) > max(1e-6 * max(step.mean(), 1e-12), 4 * eps * np.abs(u).max()):
             raise ValueError(f"{name}: {label} coordinates are not evenly spaced; pass "
                              "sample_area= (m² per point)")
         pitches.append(step.mean())

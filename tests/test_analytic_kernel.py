@@ -136,7 +136,8 @@ def test_against_the_sampled_kernel_on_a_large_wall():
     A = analytic_kernel(scan, t, grid, falloff=True, kernel_shape=ks)
     assert S.info["energy_fraction"] > 0.99
     assert _corr(S.values, A.values) > 0.98
-    assert np.sum(A.values) == pytest.approx(np.sum(S.values), rel=0.05)
+    # float(): np.sum of a JAX array is a JAX array, which pytest.approx (9.2) refuses
+    assert float(np.sum(A.values)) == pytest.approx(float(np.sum(S.values)), rel=0.05)
 
 
 def test_analytic_kernel_through_reconstruct_finds_a_point():

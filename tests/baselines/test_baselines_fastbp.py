@@ -110,9 +110,10 @@ def test_flipped_and_y_major_order(random_meas):
         assert rel(fast_confocal_backproject(m2, GRID, lateral=lateral), exact) < 0.01
 
 
+@pytest.mark.float64  # float64 on request next to float32, and the float64 plan's reuse
 def test_dtypes_and_plan_reuse(random_meas):
-    m = random_meas["uniform"]
-    m32 = nj.Measurement(m.scan, TIME, np.asarray(m.data, np.float32))
+    m32 = random_meas["uniform"]  # built in float32 (module fixture)
+    m = nj.Measurement(m32.scan, TIME, np.asarray(m32.data, np.float64))
     exact = nj.backproject(m, GRID, falloff=False)
     f32 = fast_confocal_backproject(m32, GRID)
     f64 = fast_confocal_backproject(m, GRID)
@@ -132,9 +133,13 @@ def test_dtypes_and_plan_reuse(random_meas):
 def test_linear_in_the_data(random_meas):
     a, b = random_meas["uniform"].data, random_meas["gauss"].data
     scan = random_meas["uniform"].scan
-    plan = fast_backprojector(scan, TIME, GRID, dtype=jnp.float64)
-    np.testing.assert_allclose(np.asarray(plan(2.0 * a - 3.0 * b)),
-                               np.asarray(2.0 * plan(a) - 3.0 * plan(b)), rtol=1e-9, atol=1e-9)
+    plan = fast_backprojector(scan, TIME, GRID, dtype=jnp.float32)
+    pa, pb = np.asarray(plan(a)), np.asarray(plan(b))
+    # float32: FFTs over the 450 ladder nodes and 16-term lateral matmuls round each output to
+    # ≲ 20 eps32 of its scale, bounded by max|2Pa| + max|3Pb| (measured 6 eps32 of it)
+    scale = np.abs(2.0 * pa).max() + np.abs(3.0 * pb).max()
+    np.testing.assert_allclose(np.asarray(plan(2.0 * a - 3.0 * b)), 2.0 * pa - 3.0 * pb,
+                               rtol=0, atol=64 * float(np.finfo(np.float32).eps) * scale)
 
 
 def test_predicate(random_meas, point_capture):

@@ -93,6 +93,7 @@ def test_lct_options_change_the_result(point_capture):
         assert abs(pos[2] - p[2]) <= 0.0051
 
 
+@pytest.mark.float64  # compares the float64 result with the float32 one
 def test_float64_matches_float32(point_capture):
     meas, _ = point_capture
     grid = _native(meas)

@@ -70,8 +70,9 @@ def test_single_laser_shrinks_the_sensor_grid():
     meas = render_points(scan, time, POINT)
     c = nmo_to_confocal(meas)
     assert c.scan.grid_shape == (12, 12)
+    # midpoints of float32 points (≤ 0.35 m): ≤ 1 ulp ≈ 3e-8 m off (measured 1.8e-8)
     np.testing.assert_allclose(np.asarray(c.scan.sensor_points),
-                               0.5 * (sensors + laser[None]), atol=1e-12)
+                               0.5 * (sensors + laser[None]), atol=float(np.finfo(np.float32).eps))
     grid = lattice_grid(c.scan, c.time, z_range=(0.1, 0.7), voxel_size=0.005)
     for f in (lct, fk):
         pos, _ = peak_position(f(c, grid), grid)

@@ -77,7 +77,8 @@ def test_tiny_batch_end_to_end(tmp_path):
         assert prov["config_sha256"] == schema.load_config(cfg).sha256
         assert prov["versions"]["numpy"] == np.__version__
         assert prov["versions"]["nlosjax"] is not None
-        assert prov["device"]["platform"] == "cpu" and prov["device"]["x64"] is True
+        # the precision the run used: float32, the suite's (and JAX's) default
+        assert prov["device"]["platform"] == "cpu" and prov["device"]["x64"] is False
         assert "revision" in prov["git"] and prov["started"] <= prov["finished"]
     # the depth filter sweep really ran two different filters
     fbp = [r for r in runs if r.method.method == "fbp"]
@@ -210,8 +211,6 @@ def test_write_interrupted_midway_leaves_no_file(tmp_path, monkeypatch):
 
 KILL_SCRIPT = """
 import sys
-import jax
-jax.config.update("jax_enable_x64", True)
 from nlosjax.cli import main
 sys.exit(main(["run", sys.argv[1], "--out", sys.argv[2], "--no-report"]))
 """

@@ -92,10 +92,14 @@ def test_cluster_sweep_gives_the_local_results(sweep):
         assert cm["metrics"].keys() == lm["metrics"].keys()
         assert "ref_volume_error" in lm["metrics"]
         for k, v in lm["metrics"].items():
+            if v is None:  # a metric without a value (pytest 9.2's approx refuses None)
+                assert cm["metrics"][k] is None, k
+                continue
             assert cm["metrics"][k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
         assert cm["params"] == lm["params"] and cm["grid"] == lm["grid"]
         prov = json.loads((cf / "provenance.json").read_text())
-        assert prov["device"]["platform"] == "cpu" and prov["device"]["x64"] is True
+        # the workers ran in this process's precision: float32, the suite's default
+        assert prov["device"]["platform"] == "cpu" and prov["device"]["x64"] is False
         assert prov["cluster"]["worker"].startswith("tcp://")
         assert prov["config_sha256"] == schema.load_config(cfg).sha256
         assert prov["config_file"] == str(cfg.resolve())

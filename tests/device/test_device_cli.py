@@ -30,7 +30,9 @@ def test_emulated_acquire_writes_a_capture(tmp_path, capsys):
     assert "48/48 points" in msg
     m = _load(out)
     assert m.data.shape == (48, 256)
-    np.testing.assert_allclose(float(m.time.bin_width), 4 * 8e-12 * dev.C, rtol=1e-9)
+    # stored in float32: half an ulp
+    np.testing.assert_allclose(float(m.time.bin_width), 4 * 8e-12 * dev.C,
+                               rtol=float(np.finfo(np.float32).eps))
     # the capture holds exactly the photons of the recorded raw stream
     rec = dev.read_ptu(raw)
     h = dev.Histogrammer(48, 256, clock=dev.MarkerClock(start=1, end=4), binning=4)

@@ -9,6 +9,10 @@ import scipy.io
 import nlosjax as nj
 from nlosjax.io import FormatError, paper_grid, read_conv_nlos, suggested_grid
 
+# the readers hand back float32 (the default dtype): file values rounded to float32 exactly;
+# axes computed in float32 from float32 ends are off by ≲ 2 ulps of their largest value
+EPS32 = float(np.finfo(np.float32).eps)
+
 
 def _struct(path):
     return scipy.io.loadmat(path, squeeze_me=True, struct_as_record=False)["NLOSDATA"]
@@ -46,17 +50,18 @@ def test_bunny_shapes_time_and_frame(shared_data):
     # README: 300 bins of 4.8 mm starting at 0.0012 m (bin centres): t0 = 0.0012 - 0.0024
     assert float(m.time.bin_width) == pytest.approx(0.0048)
     assert float(m.time.t0) == pytest.approx(0.0012 - 0.0024)
-    np.testing.assert_allclose(np.asarray(m.time.centers()), raw.times, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(m.time.centers()), raw.times,
+                               atol=2 * EPS32 * np.abs(raw.times).max())
     pts = np.asarray(m.scan.sensor_points)
     # wall moved from z = target_dist = 0.4 to z = 0; lateral coordinates kept
     np.testing.assert_array_equal(pts[:, 2], 0.0)
-    np.testing.assert_array_equal(pts[:, :2], raw.l[:, :2])
+    np.testing.assert_array_equal(pts[:, :2], raw.l[:, :2].astype(np.float32))
     # x-major: x constant along a grid row, y runs over linspace(-0.25, 0.25, 64)
     g = pts.reshape(64, 64, 3)
     np.testing.assert_allclose(g[:, 0, 0], np.linspace(-0.25, 0.25, 64))
     np.testing.assert_allclose(g[0, :, 1], np.linspace(-0.25, 0.25, 64))
     # pair p holds transient[i, j] with p = i*64 + j, the order of NLOSDATA.l
-    np.testing.assert_array_equal(np.asarray(m.grid_data()), raw.transient)
+    np.testing.assert_array_equal(np.asarray(m.grid_data()), raw.transient.astype(np.float32))
     meta = m.metadata
     assert meta["format"] == "conv_nlos" and meta["obj_name"] == "bunny"
     assert "target_dist" in meta["conversions"]
@@ -69,10 +74,10 @@ def test_bunny_paper_grid_in_nlosjax_frame(shared_data):
     g = paper_grid(path)
     assert g.shape == (105, 105, 53)
     xs, ys, zs = (np.asarray(a) for a in g.axes())
-    np.testing.assert_allclose(xs, raw.x, atol=1e-12)
-    np.testing.assert_allclose(ys, raw.y, atol=1e-12)
+    np.testing.assert_allclose(xs, raw.x, atol=2 * EPS32 * 0.5)  # |x|, |y|, z' ≤ 0.5 m
+    np.testing.assert_allclose(ys, raw.y, atol=2 * EPS32 * 0.5)
     # depth towards the wall in the file becomes depth away from the wall: z' = 0.4 - z
-    np.testing.assert_allclose(zs, (0.4 - raw.z)[::-1], atol=1e-12)
+    np.testing.assert_allclose(zs, (0.4 - raw.z)[::-1], atol=2 * EPS32 * 0.5)
     g2 = suggested_grid(nj.load(path))
     np.testing.assert_allclose(np.asarray(g2.lo), np.asarray(g.lo))
     assert g2.shape == g.shape
@@ -111,7 +116,8 @@ def test_y_major_file_is_transposed(tmp_path):
     np.testing.assert_allclose(g[:, 0, 0], np.linspace(-0.2, 0.2, 3))
     np.testing.assert_allclose(g[0, :, 1], np.linspace(-0.3, 0.3, 4))
     # transient[j, i] of the y-major file is pair (i, j)
-    np.testing.assert_array_equal(np.asarray(m.grid_data()), d["transient"].transpose(1, 0, 2))
+    np.testing.assert_array_equal(np.asarray(m.grid_data()),
+                                  d["transient"].transpose(1, 0, 2).astype(np.float32))
     assert "transposed" in m.metadata["conversions"]
 
 
@@ -124,7 +130,8 @@ def test_5d_file_is_exhaustive_laser_major(tmp_path):
     # l is a full 3x4 lattice, s is not
     assert m.scan.grid_shape is None
     n_t = d["transient"].shape[2]
-    np.testing.assert_array_equal(np.asarray(m.data), d["transient"].reshape(-1, n_t))
+    np.testing.assert_array_equal(np.asarray(m.data),
+                                  d["transient"].reshape(-1, n_t).astype(np.float32))
     # pair p = i_l * n_s + i_s: its sensor is s[p % n_s]
     np.testing.assert_allclose(np.asarray(m.scan.sensors)[13, :2], d["s"][2, :2])
     np.testing.assert_allclose(np.asarray(m.scan.lasers)[13, :2], d["l"][1, :2])

@@ -28,7 +28,8 @@ def test_info_json_and_options(tmp_path, capsys):
     assert main(["info", str(tmp_path / "l.mat"), "--json", "-o", "bin_factor=4"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert d["format"] == "stanford_lct" and d["time"]["n_bins"] == 4
-    assert abs(d["time"]["bin_width_ps"] - 16.0) < 1e-9
+    # from the float32 bin width (m): to a few eps32
+    assert abs(d["time"]["bin_width_ps"] - 16.0) < 16.0 * 4 * float(np.finfo(np.float32).eps)
     assert d["wall"]["x_m"] == [-0.5, 0.5] and d["grid_shape"] == [2, 3]
     assert describe(tmp_path / "l.mat")["n_pairs"] == 6
 

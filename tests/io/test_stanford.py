@@ -185,6 +185,7 @@ def test_fk_interactive_frames(tmp_path):
     with pytest.raises(FormatError, match="frame="):
         nj.load(tmp_path / "meas_32.mat", rectified=True)
     m = nj.load(tmp_path / "meas_32.mat", rectified=True, frame=2)
-    np.testing.assert_array_equal(np.asarray(m.grid_data()), frames[2].transpose(1, 0, 2))
+    np.testing.assert_array_equal(np.asarray(m.grid_data()),
+                                  frames[2].transpose(1, 0, 2).astype(np.float32))
     with pytest.raises(FormatError, match="frame"):
         nj.load(tmp_path / "meas_32.mat", rectified=True, frame=3)

@@ -39,9 +39,10 @@ def test_z_scene_fields(shared_data):
     assert m.metadata["format"] == "tal" and m.metadata["H_format"] == "T_Sx_Sy"
     assert m.scan.kind == "confocal" and m.scan.grid_shape == (32, 32)
     assert m.data.shape == (1024, 256)
-    assert float(m.time.bin_width) == 0.05 and m.time.n_bins == 256
+    # the file's values rounded to float32 (the default dtype), exactly
+    assert float(m.time.bin_width) == float(np.float32(0.05)) and m.time.n_bins == 256
     # t_start = 0 is the centre of bin 0
-    assert float(m.time.t0) == -0.025
+    assert float(m.time.t0) == float(np.float32(-0.025))
     # pixel centres of a 2 m x 2 m wall in z = 0, x-major
     np.testing.assert_allclose(np.asarray(m.scan.sensor_points), nj.Scan.grid((0, 0), 2.0,
                                                                                (32, 32)),
@@ -119,9 +120,9 @@ def test_written_file_is_tal_shaped(tmp_path, make_measurement):
         assert f.attrs["nlosjax_kind"] == "confocal"
     # written with the "start" convention, t_start is t0 and still reads back exactly
     p2 = save(tmp_path / "s.hdf5", m, t_start_convention="start")
-    with h5py.File(p2) as f:
-        assert float(f["t_start"][()]) == 0.1234567
-    assert float(nj.load(p2).time.t0) == 0.1234567
+    with h5py.File(p2) as f:  # the float32 t0 of m, exactly
+        assert float(f["t_start"][()]) == float(np.float32(0.1234567))
+    assert float(nj.load(p2).time.t0) == float(np.float32(0.1234567))
 
 
 def _tal_file(path, H, hfmt, s_grid, l_grid, **extra):
@@ -148,14 +149,14 @@ def test_foreign_layouts(tmp_path):
     _tal_file(tmp_path / "a.h5", H, 1, g, one)
     m = nj.load(tmp_path / "a.h5")
     assert m.scan.kind == "exhaustive" and m.scan.n_lasers == 1 and m.scan.grid_shape == (3, 2)
-    np.testing.assert_array_equal(np.asarray(m.data), H.reshape(5, 6).T)
+    np.testing.assert_array_equal(np.asarray(m.data), H.reshape(5, 6).T.astype(np.float32))
     # T_Sx_Sy with the grid's first axis along y: reordered to x-major pairs
     gt = g.transpose(1, 0, 2)
     Ht = H.transpose(0, 2, 1)
     _tal_file(tmp_path / "b.h5", Ht, 1, gt, gt)
     mb = nj.load(tmp_path / "b.h5")
     assert mb.scan.kind == "confocal" and mb.scan.grid_shape == (3, 2)
-    np.testing.assert_array_equal(np.asarray(mb.data), H.reshape(5, 6).T)
+    np.testing.assert_array_equal(np.asarray(mb.data), H.reshape(5, 6).T.astype(np.float32))
     np.testing.assert_allclose(np.asarray(mb.scan.sensor_points), g.reshape(-1, 3))
     # T_Lx_Ly_Sx_Sy
     H5 = rng.random((4, 2, 1, 3, 2))
@@ -163,13 +164,13 @@ def test_foreign_layouts(tmp_path):
     _tal_file(tmp_path / "c.h5", H5, 2, g, lg)
     mc = nj.load(tmp_path / "c.h5")
     assert mc.scan.kind == "exhaustive" and mc.scan.grid_shape == (2, 1, 3, 2)
-    np.testing.assert_array_equal(np.asarray(mc.data)[7], H5[:, 1, 0, 0, 1])
+    np.testing.assert_array_equal(np.asarray(mc.data)[7], H5[:, 1, 0, 0, 1].astype(np.float32))
     # T_Li_Si
     H4 = rng.random((4, 2, 6))
     _tal_file(tmp_path / "d.h5", H4, 4, g.reshape(-1, 3), lg.reshape(-1, 3))
     md = nj.load(tmp_path / "d.h5")
     assert md.scan.kind == "exhaustive" and md.scan.grid_shape is None
-    np.testing.assert_array_equal(np.asarray(md.data)[6 + 4], H4[:, 1, 4])
+    np.testing.assert_array_equal(np.asarray(md.data)[6 + 4], H4[:, 1, 4].astype(np.float32))
 
 
 def test_times_with_legs_are_rectified(tmp_path):

@@ -102,7 +102,9 @@ def test_background():
     m = _meas()
     d = np.asarray(m.data)
     a = subtract_background(m, bins=(0, 4), clip=False)
-    np.testing.assert_allclose(np.asarray(a.data), d - d[:, :4].mean(axis=1, keepdims=True))
+    # float32 differences: rounding of a few eps32 of max|d|, not of the (small) results
+    np.testing.assert_allclose(np.asarray(a.data), d - d[:, :4].mean(axis=1, keepdims=True),
+                               atol=4 * float(np.finfo(np.float32).eps) * np.abs(d).max())
     b = subtract_background(m, 0.5)
     np.testing.assert_allclose(np.asarray(b.data), np.maximum(d - 0.5, 0))
     bg = m.with_data(0.25 * d)

@@ -26,7 +26,7 @@ def test_wall_on_z0_and_object_in_front(shared_data):
     # x-major: the dataset's x is x, its z (up) is y; 0.6 m between the outer points
     np.testing.assert_allclose(g[:, 0, 0], np.linspace(-0.3, 0.3, 64), atol=1e-5)
     np.testing.assert_allclose(g[0, :, 1], np.linspace(-0.3, 0.3, 64), atol=1e-5)
-    assert float(m.time.bin_width) == 0.0025 and float(m.time.t0) == 0.0
+    assert float(m.time.bin_width) == float(np.float32(0.0025)) and float(m.time.t0) == 0.0
     # legs of 0.25 .. 0.88 m removed: 1024 - ceil(0.8846 / 0.0025) bins measured everywhere
     assert m.time.n_bins == 1024 - 354
     # the hidden T (the dataset's y = -0.5) now lies in front of the wall, z ~ +0.5

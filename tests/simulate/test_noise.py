@@ -68,7 +68,9 @@ def test_gaussian_jitter():
     delta[:, 50] = 3.0
     out = N.jitter(delta, t, sigma=sigma)
     np.testing.assert_allclose(out.sum(1), 3.0, rtol=1e-12)  # nothing pushed out
-    np.testing.assert_allclose(out[0, 50 - c:50 + c + 1], 3.0 * k, rtol=1e-12)
+    # the kernel of the axis' own (float32) bin width, 0.01 to 2e-8
+    k_t, _ = N.gaussian_kernel(sigma, float(t.bin_width))
+    np.testing.assert_allclose(out[0, 50 - c:50 + c + 1], 3.0 * k_t, rtol=1e-12)
     assert np.all(out >= 0)
     # near the end of the window the delayed part is lost
     edge = np.zeros(100)

@@ -13,6 +13,16 @@ import nlosjax as nj
 from nlosjax import simulate as sim
 
 
+EPS32 = float(np.finfo(np.float32).eps)
+
+
+def _tquant(path, t0, w):
+    """Float32 time quantisation: the bin position (path − t0)/w of a path known to a few ulps
+    moves by ≈ 2·eps32·(path + |t0|)/w bins, that fraction of a point's weight moving between
+    two bins (a render in float32 against a float64 formula, or two float32 evaluations)."""
+    return 2 * EPS32 * (path + abs(t0)) / w
+
+
 def _tri(t, c, w):
     return np.maximum(0.0, 1.0 - np.abs(t - c) / w)
 
@@ -46,7 +56,8 @@ def test_one_point_non_confocal_by_hand():
     f = u - k0
     want = np.zeros(60)
     want[k0], want[k0 + 1] = value * (1 - f), value * f
-    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * value)
+    # the cosines and falloff: ~16 roundings; the split: time quantisation (measured 1.5e-6)
+    np.testing.assert_allclose(got, want, rtol=16 * EPS32, atol=_tquant(path, 0.9, 0.01) * value)
     assert np.count_nonzero(got) == 2
 
 
@@ -59,7 +70,8 @@ def test_one_point_confocal_closed_form():
     # path 0.8 m = bin centre 79.5 → split 0.5/0.5 between bins 79 and 80
     want = np.zeros(100)
     want[79] = want[80] = 0.5 * rho * a / d**4
-    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+    tol = _tquant(0.8, 0.0, 0.01)  # the 0.5/0.5 split, to float32's bin position
+    np.testing.assert_allclose(got, want, rtol=tol, atol=tol * want.max())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -76,7 +88,8 @@ def test_cosine_switch():
     # with cosines every pair is dimmer by exactly cos(wall)² cos(point)² = (z / r)⁴ here
     pts = np.asarray(scan.sensor_points)
     r = np.linalg.norm(x - pts, axis=1)
-    np.testing.assert_allclose(on.sum(1), off.sum(1) * (x[0, 2] / r) ** 4, rtol=1e-12)
+    # four float32 cosines, each a few roundings (measured 3 eps32)
+    np.testing.assert_allclose(on.sum(1), off.sum(1) * (x[0, 2] / r) ** 4, rtol=16 * EPS32)
     # a point that faces away from the wall gives nothing with cosines, the same without
     away = -towards
     on_away = np.asarray(sim.render_points(scan, time, x, away, 1.0, 1.0, cosines=True))
@@ -114,7 +127,7 @@ def test_disk_closed_form(cosines):
         return 2 * np.pi * d**4 * r**-7 if cosines else 2 * np.pi * r**-3
 
     r_max = np.hypot(R, d)
-    centres = np.asarray(time.centers())
+    centres = 0.7 + (np.arange(40) + 0.5) * 0.01  # the axis as defined (float64)
     want = np.zeros(time.n_bins)
     for k, c in enumerate(centres):
         a, b = max(d, (c - 0.01) / 2), min(r_max, (c + 0.01) / 2)
@@ -175,10 +188,12 @@ def test_energy_kept_by_binning():
     rl = np.linalg.norm(pts[None] - L[:, None], axis=-1)
     rs = np.linalg.norm(pts[None] - S[:, None], axis=-1)
     want = np.sum(alb * area / (rl**2 * rs**2), axis=1)
-    np.testing.assert_allclose(got.sum(1), want, rtol=1e-12)
+    # float32 sums of 500 positive terms of ~10 roundings each: ≲ 64 eps32 even if the bins
+    # accumulate sequentially (measured 0.8 eps32)
+    np.testing.assert_allclose(got.sum(1), want, rtol=64 * EPS32)
     np.testing.assert_allclose(got @ np.asarray(time.centers()),
                                np.sum(alb * area * (rl + rs) / (rl**2 * rs**2), axis=1),
-                               rtol=1e-12)
+                               rtol=64 * EPS32)
 
 
 def test_weight_outside_the_axis_drops_out():
@@ -188,8 +203,9 @@ def test_weight_outside_the_axis_drops_out():
     got = np.asarray(sim.render_points(scan, time, [[0.0, 0.0, 0.399]], None, 1.0, 1.0,
                                        cosines=False))[0]
     w = 1 / 0.399**4
-    np.testing.assert_allclose(got[79], 0.7 * w, rtol=1e-9)
-    np.testing.assert_allclose(got.sum(), 0.7 * w, rtol=1e-9)
+    tol = _tquant(0.798, 0.0, 0.01) / 0.7  # the split of a float32 path
+    np.testing.assert_allclose(got[79], 0.7 * w, rtol=tol)
+    np.testing.assert_allclose(got.sum(), 0.7 * w, rtol=tol)
     # wholly outside: nothing
     far = sim.render_points(scan, time, [[0.0, 0.0, 0.6]], None, 1.0, 1.0, cosines=False)
     assert float(jnp.abs(far).sum()) == 0.0
@@ -226,7 +242,9 @@ def test_matches_core_forward_on_voxel_centres(kind):
     want = np.asarray(nj.forward(scan, time, grid, rho, falloff=True, interp="linear"))
     got = np.asarray(sim.render_points(scan, time, pts, None, alb, 1.0, cosines=False))
     assert np.abs(want).max() > 0
-    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12 * np.abs(want).max())
+    # paths ≤ 2 m on 1 cm bins from t0 = 0.5
+    np.testing.assert_allclose(got, want, rtol=16 * EPS32,
+                               atol=_tquant(2.0, 0.5, 0.01) * np.abs(want).max())
 
 
 def test_exhaustive_equals_pairs_and_chunks_do_not_matter():
@@ -240,13 +258,16 @@ def test_exhaustive_equals_pairs_and_chunks_do_not_matter():
     ref = np.asarray(sim.render_points(scan, time, pts, nrm, 1.0, 1e-3))
     assert np.abs(ref).max() > 0
     as_pairs = np.asarray(sim.render_points(scan.as_pairs(), time, pts, nrm, 1.0, 1e-3))
-    np.testing.assert_allclose(as_pairs, ref, rtol=1e-12, atol=1e-14)
+    # the same float32 arithmetic in other groupings (paths ≤ 1.5 m)
+    tol = dict(rtol=16 * EPS32, atol=_tquant(1.5, 0.5, 0.01) * np.abs(ref).max())
+    np.testing.assert_allclose(as_pairs, ref, **tol)
     for pc, qc in ((1, None), (3, 8), (None, 1000)):
         got = np.asarray(sim.render_points(scan, time, pts, nrm, 1.0, 1e-3, pair_chunk=pc,
                                            point_chunk=qc))
-        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(got, ref, **tol)
 
 
+@pytest.mark.float64  # asks for dtype=float64 next to the float32 default
 def test_float32_default_follows_the_points():
     scan = nj.Scan.confocal(np.zeros((1, 3)))
     time = nj.TimeAxis(0.0, 0.01, 100)
@@ -257,6 +278,7 @@ def test_float32_default_follows_the_points():
     np.testing.assert_allclose(np.asarray(out), np.asarray(out64), rtol=1e-5)
 
 
+@pytest.mark.float64  # central differences with a 1e-7 step
 def test_gradient_matches_finite_differences():
     scan = nj.Scan.confocal(nj.Scan.grid((0.0, 0.0), 0.4, (2, 2)))
     time = nj.TimeAxis(0.0, 0.01, 200)

@@ -34,6 +34,9 @@ class Script:
         env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
         env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
         env["JAX_PLATFORMS"] = "cpu"
+        # JAX's default float32, as users run it (check_baselines.py's "grid" part turns
+        # float64 on itself: it compares float64 results by name)
+        env["JAX_ENABLE_X64"] = "0"
         self.name, self.timeout = name, timeout
         self.proc = subprocess.Popen([sys.executable, str(HERE / name), *map(str, args)],
                                      env=env, cwd=str(ROOT), stdout=subprocess.PIPE,

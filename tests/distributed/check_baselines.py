@@ -16,7 +16,10 @@ assert "device_count" in os.environ.get("XLA_FLAGS", ""), "run with XLA_FLAGS se
 
 import jax  # noqa: E402
 
-jax.config.update("jax_enable_x64", True)
+PART = sys.argv[1] if len(sys.argv) > 1 else "grid"
+# "grid" compares float64 results, by name, next to the float32 default: x64 on there; the
+# full-operator solves ("solve") run in float32, as users run them
+jax.config.update("jax_enable_x64", PART == "grid")
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -121,6 +124,5 @@ def check_solve(out, mesh):
 
 
 out = {"n_devices": len(jax.devices())}
-part = sys.argv[1] if len(sys.argv) > 1 else "grid"
-(check_grid if part == "grid" else check_solve)(out, D.make_mesh(8))
+(check_grid if PART == "grid" else check_solve)(out, D.make_mesh(8))
 print(json.dumps(out))

@@ -6,8 +6,6 @@ import os
 assert "device_count" in os.environ.get("XLA_FLAGS", ""), "run with XLA_FLAGS set"
 
 import jax  # noqa: E402
-
-jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 

@@ -11,8 +11,6 @@ import re
 assert "device_count" in os.environ.get("XLA_FLAGS", ""), "run with XLA_FLAGS set"
 
 import jax  # noqa: E402
-
-jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 

@@ -17,8 +17,6 @@ from nlosjax.distributed import multihost  # noqa: E402
 spec = multihost.initialize(initialization_timeout=60)
 
 import jax  # noqa: E402
-
-jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.experimental import multihost_utils  # noqa: E402
@@ -35,7 +33,7 @@ pts = nj.Scan.grid((0, 0), 1.0, (4, 4))
 scan = nj.Scan.confocal(pts)
 time = nj.TimeAxis(0.5, 0.02, 48)
 grid = nj.VolumeGrid([-0.5, -0.5, 0.3], [0.5, 0.5, 0.9], (6, 5, 4))
-data = rng.random((scan.n_pairs, time.n_bins))
+data = rng.random((scan.n_pairs, time.n_bins)).astype(np.float32)  # float32, as users run
 mesh = D.make_mesh()
 sl = multihost.local_pairs(scan.n_pairs)
 garr = jax.make_array_from_process_local_data(NamedSharding(mesh, P("d", None)), data[sl],

@@ -7,7 +7,11 @@ import pytest
 from _dist_common import Script
 
 F32 = 1e-5  # float32: rounding of differently ordered FFTs
-F64 = 1e-10
+F64 = 1e-10  # the float64 LCT / f-k runs (asked for by name in check_baselines.py)
+# the full-operator solves, in float32: 15 iterations carry the sharded operators' rounding
+# differences (≲ 10 eps32 per application, tests/distributed/test_sharded.py); LSMR, a Krylov
+# method, amplifies them by up to ~cond(A) (measured 9e-6 for LSMR, 9e-7 for FISTA)
+SOLVE32 = 1e-4
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +74,7 @@ def test_planner_sizes_a_512_scan(grid_result):
 
 @pytest.mark.parametrize("method", ["full-cg", "full-fista"])
 def test_full_operator_solves_on_a_sharded_measurement(solve_result, method):
-    assert solve_result[method] < F64
+    assert solve_result[method] < SOLVE32
     it, it_ref = solve_result[method + "_iters"]
     assert it == it_ref
     assert solve_result["full_cg_lowered"] == ["all_reduce", "manual_computation"]

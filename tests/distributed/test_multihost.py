@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from nlosjax.distributed.multihost import cluster_from_env, local_pairs
@@ -47,4 +48,6 @@ def test_two_processes_on_localhost(scripts):
     for r in res:
         assert r["source"] == "env"
         assert (r["global_devices"], r["local_devices"]) == (4, 2)
-        assert r["error"] < 1e-12  # pair-sharded over 2 hosts == one device
+        # pair-sharded over 2 hosts == one device, to float32 rounding: the two hosts' partial
+        # volumes summed in another order (≲ 16 pairs · eps32; float32, as users run it)
+        assert r["error"] < 64 * float(np.finfo(np.float32).eps)

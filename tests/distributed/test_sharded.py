@@ -2,9 +2,21 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
-TOL = 1e-12  # float64: rounding only
+EPS32 = float(np.finfo(np.float32).eps)
+# float32 (the scripts run in JAX's default precision). Operators: a sharded program fuses and
+# reduces in another order; its worst case is the time quantisation of float32 paths (≤ 2.3 m
+# plus t0 = 0.5 m on 2 cm bins), 2·eps32·2.8/0.02 ≈ 3e-5 of the largest entry (measured
+# ≤ 1.3e-6 = 10 eps32)
+TOL = 2 * EPS32 * 2.8 / 0.02
+# the Gram operator and its Wiener solve: complex64 FFTs in another order, ≲ 32 eps32 (measured
+# ≤ 2.5 eps32)
+GRAM_TOL = 32 * EPS32
+# 20-30 FISTA/ADMM iterations carry those differences along (non-expansive steps add ≲ one
+# operator's rounding each): ≲ 256 eps32 = 3e-5 (measured ≤ 1.7e-6)
+SOLVER_TOL = 256 * EPS32
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +72,7 @@ def test_memory_plan_suggests_a_sharding_that_fits(ops_result):
 
 def test_gram_matches_single_device(gram_result):
     for k in ("call", "adjoint", "wiener", "wiener_edge", "repad_call"):
-        assert gram_result[k] < TOL, k
+        assert gram_result[k] < GRAM_TOL, k
     assert gram_result["call_spec"].startswith(("PartitionSpec('d'", "P('d'"))
     assert gram_result["repad_shapes"][1][0] % 4 == 0 and gram_result["repad_shapes"][0] != \
         gram_result["repad_shapes"][1]
@@ -73,7 +85,7 @@ def test_gram_fft_is_distributed(gram_result):
 
 @pytest.mark.parametrize("solver", ["ADMM", "FISTA"])
 def test_solvers_match_single_device(gram_result, solver):
-    assert gram_result[solver] < 1e-10
+    assert gram_result[solver] < SOLVER_TOL
     it, it_ref = gram_result[solver + "_iters"]
     assert it == it_ref
     assert gram_result[solver + "_spec"].startswith(("PartitionSpec('d'", "P('d'"))

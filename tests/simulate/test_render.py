@@ -12,7 +12,6 @@ from scipy import integrate
 import nlosjax as nj
 from nlosjax import simulate as sim
 
-
 EPS32 = float(np.finfo(np.float32).eps)
 
 

@@ -10,6 +10,14 @@ import optimistix as optx
 __all__ = ["cg_normal", "lstsq_cg", "lsmr"]
 
 
+def _norm(x):
+    """``‖x‖₂`` without overflow: scaled by ``max|x|`` first (in float32 the squares of entries
+    above ~1.8e19 overflow; ``GᵀG v`` of a falloff Gram reaches 1e28 near the wall)."""
+    m = jnp.max(jnp.abs(x))
+    ms = jnp.where((m > 0) & jnp.isfinite(m), m, 1.0)
+    return jnp.linalg.norm(x / ms) * ms
+
+
 def cg_normal(normal_op, rhs, *, rtol=1e-4, max_steps=50, x0=None, preconditioner=None):
     """Solve ``N x = rhs`` for a symmetric PSD ``normal_op`` with lineax CG.
 
@@ -17,7 +25,9 @@ def cg_normal(normal_op, rhs, *, rtol=1e-4, max_steps=50, x0=None, preconditione
     CG step ``‖Δx‖`` below ``rtol`` in the normalised solution space (lineax tests both). lineax
     scales its tolerances per element, so the system is first normalised (``rhs/‖rhs‖``,
     ``N/s`` with ``s`` the Rayleigh quotient of ``rhs``) and solved with ``atol = rtol``,
-    ``rtol = 0``: the residual test then reads exactly as above.
+    ``rtol = 0``: the residual test then reads exactly as above. Below ``10·eps`` of the dtype
+    (``1.2e-6`` in float32) CG cannot go: it stops there, and ``converged`` says whether the
+    ``rtol`` asked for was met.
 
     ``preconditioner`` (optional) applies an SPD approximation of ``N⁻¹``; ill-conditioned
     float32 systems (the Gram kernel is strongly low-pass) break CG down without one.
@@ -28,7 +38,7 @@ def cg_normal(normal_op, rhs, *, rtol=1e-4, max_steps=50, x0=None, preconditione
     """
     # everything in normalised units: in float32, rhs·N·rhs overflows for raw photon counts
     tiny = jnp.finfo(rhs.dtype).tiny
-    bnorm = jnp.linalg.norm(rhs)
+    bnorm = _norm(rhs)
     bsafe = jnp.where(bnorm > 0, bnorm, 1.0)
     bhat = rhs / bsafe
     scale = jnp.vdot(bhat, normal_op(bhat))
@@ -39,7 +49,13 @@ def cg_normal(normal_op, rhs, *, rtol=1e-4, max_steps=50, x0=None, preconditione
         return normal_op(v) / scale
 
     op = lx.FunctionLinearOperator(op_n, struct, tags=lx.positive_semidefinite_tag)
-    solver = lx.CG(rtol=0.0, atol=rtol, norm=optx.two_norm, max_steps=max_steps)
+    # CG stops at 10 eps of the dtype at the latest: below that the recursive residual still
+    # falls but the true one no longer does, and lineax's periodic residual refresh makes the
+    # iterate drift (float32, cond 180, rtol 1e-10: residual 5e-7 at step 18, 2e-2 after 200
+    # steps). ``converged`` still compares the true residual with the rtol asked for.
+    floor = 10 * float(jnp.finfo(rhs.dtype).eps)
+    solver = lx.CG(rtol=0.0, atol=jnp.maximum(rtol, floor).astype(rhs.dtype),
+                   norm=optx.two_norm, max_steps=max_steps)
     options = {} if x0 is None else {"y0": x0 * scale / bsafe}
     if preconditioner is not None:
         options["preconditioner"] = lx.FunctionLinearOperator(
@@ -90,7 +106,7 @@ def lsmr(A, b, x_like, *, rtol=1e-4, max_steps=50, x0=None):
         x, info = lsmr(A64, b.astype(jnp.float64), x_like.astype(jnp.float64), rtol=rtol,
                        max_steps=max_steps, x0=x64)
         return x.astype(jnp.float32), info
-    bnorm = jnp.linalg.norm(b)
+    bnorm = _norm(b)
     bsafe = jnp.where(bnorm > 0, bnorm, 1.0)
     struct = jax.ShapeDtypeStruct(x_like.shape, x_like.dtype)
     op = lx.FunctionLinearOperator(A, struct)

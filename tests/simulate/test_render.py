@@ -420,7 +420,9 @@ def test_visibility_occluder_drops_shadowed_points(ray_engine):
         assert shadow.sum() > 20
         want = np.asarray(sim.render_points(nj.Scan.confocal(w[None]), time, back[~shadow],
                                             nrm, 1.0, 1e-4))[0]
-        np.testing.assert_allclose(got[p], want, rtol=1e-12, atol=1e-12 * want.max())
+        # float32 sums over the lit samples in another order (zero weights against dropped
+        # samples): measured 4.9e-6 relative in a bin of ~3600 terms
+        np.testing.assert_allclose(got[p], want, rtol=2e-5, atol=1e-6 * want.max())
         assert got[p].sum() < free[p].sum()
     # render_mesh passes the scene as its own occluder
     n = 5000 if ray_engine == "embree" else 1000  # the pure-Python intersector is slow

@@ -45,20 +45,21 @@ def _precision(request):
     ``JAX_ENABLE_X64`` is set for the subprocesses it starts. JAX keys its jit and
     compilation caches on the flag, so nothing compiled under one mode is reused under the
     other. Fixtures run before this one (wider scopes, or requested earlier) build their arrays
-    in float32: a float64 test builds its float64 inputs itself.
+    in float32: a float64 test builds its float64 inputs itself. After every test the session
+    is float32 again, also when the test itself switched x64 on (a CLI's ``--float64``).
     """
     want = request.node.get_closest_marker("float64") is not None
-    if want == bool(jax.config.jax_enable_x64):
-        yield
-        return
     old_env = os.environ.get("JAX_ENABLE_X64")
-    jax.config.update("jax_enable_x64", want)
-    os.environ["JAX_ENABLE_X64"] = "1" if want else "0"
+    if want:
+        jax.config.update("jax_enable_x64", True)
+        os.environ["JAX_ENABLE_X64"] = "1"
     try:
         yield
     finally:
-        jax.config.update("jax_enable_x64", not want)
-        if old_env is None:
-            os.environ.pop("JAX_ENABLE_X64", None)
-        else:
-            os.environ["JAX_ENABLE_X64"] = old_env
+        if jax.config.jax_enable_x64:
+            jax.config.update("jax_enable_x64", False)
+        if want:
+            if old_env is None:
+                os.environ.pop("JAX_ENABLE_X64", None)
+            else:
+                os.environ["JAX_ENABLE_X64"] = old_env

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import jax
 import numpy as np
+import pytest
 
 import nlosjax as nj
 
@@ -60,3 +61,27 @@ def test_backprojection_accumulates_65536_pairs_to_sqrt_n_eps():
     worst = np.max(np.abs(v32 - v64) / v64)
     assert rel_l2 <= np.sqrt(n) * EPS32, rel_l2 / EPS32
     assert worst <= 4 * np.sqrt(n) * EPS32, worst / EPS32
+
+
+# the float64 marker (tests/conftest.py): x64 for the marked test only, and nothing compiled in
+# one precision is reused in the other (JAX keys its caches on the flag)
+@jax.jit
+def _twice(x):
+    return 2.0 * x + jax.numpy.arange(3.0)
+
+
+def test_default_is_float32():
+    assert not jax.config.jax_enable_x64
+    assert jax.numpy.asarray(1.0).dtype == np.float32
+    assert _twice(np.ones(3)).dtype == np.float32
+
+
+@pytest.mark.float64  # checks the marker itself
+def test_float64_marker_switches_x64_on_for_this_test():
+    assert jax.config.jax_enable_x64
+    assert jax.numpy.asarray(1.0).dtype == np.float64
+    assert _twice(np.ones(3)).dtype == np.float64  # recompiled, not the float32 program
+
+
+def test_and_off_again_after_it():
+    test_default_is_float32()

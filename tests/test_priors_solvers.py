@@ -150,8 +150,10 @@ def test_fista_and_admm_agree_with_tv():
     x_true[1:4, 2:5, 1:3] = 1.0
     b = G(jnp.asarray(x_true)) + 0.05 * jnp.asarray(RNG.normal(size=(6, 6, 4)))
     prob = LeastSquares(G, b, P.make_prior(l1=0.05, tv=0.5, tv_iterations=200))
-    a = solve(FISTA(rtol=1e-10, max_steps=3000), prob)
-    c = solve(ADMM(rtol=1e-9, max_steps=4000), prob)
+    # float32 meets RTOL32 (530 and 1100 steps); 1e-10 would run all 3000 and 4000
+    a = solve(FISTA(rtol=RTOL32, max_steps=3000), prob)
+    c = solve(ADMM(rtol=RTOL32, max_steps=4000), prob)
+    assert bool(a.converged) and bool(c.converged)
     fa, fc = float(prob.objective(a.value)), float(prob.objective(c.value))
     assert abs(fa - fc) <= 2e-3 * abs(fa)
     np.testing.assert_allclose(a.value, c.value, atol=2e-2 * float(jnp.max(a.value)))

@@ -75,7 +75,7 @@ def test_adjoint_dot_product(kind, falloff, interp, cosines):
 
 
 @pytest.mark.float64  # exact transposes: the dot-product test at float64 rounding level
-@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("kind", ["confocal", "exhaustive", "pairs"])  # the three code paths
 def test_adjoint_dot_product_exact_in_float64(kind):
     scan = make_scan(kind)
     for interp in ("nearest", "linear"):

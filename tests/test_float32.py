@@ -85,3 +85,16 @@ def test_float64_marker_switches_x64_on_for_this_test():
 
 def test_and_off_again_after_it():
     test_default_is_float32()
+
+
+def test_power_iteration_does_not_overflow():
+    """‖GᵀG v‖ of a falloff Gram near the wall reaches 1e28 in float32: the squares of its
+    entries overflow an unscaled norm (the estimate came out 0, and gram-fista NaN)."""
+    from nlosjax.gram import GramOperator
+    from nlosjax.solvers import power_iteration
+
+    k = np.zeros((3, 3, 3))
+    k[1, 1, 1] = 1.0
+    G = GramOperator(k, (4, 4, 4), weight=np.full(4, 1e15))  # GᵀG = 1e30·I
+    lam = float(power_iteration(G, (4, 4, 4), np.float32))
+    np.testing.assert_allclose(lam, 1e30, rtol=1e-5)

@@ -156,6 +156,25 @@ def test_kernel_cache_roundtrip(tmp_path):
     np.testing.assert_allclose(k3.values, k1.values)
 
 
+def test_kernel_cache_is_per_dtype(tmp_path):
+    """A kernel cached by a float32 run is not served to a float64 run of the same geometry
+    (binary fractions: the same numbers in both precisions, so the geometry alone cannot tell
+    the two apart)."""
+    def geometry():
+        scan = nj.Scan.confocal(nj.Scan.grid((0.0, 0.0), 1.0, (4, 4)), grid_shape=(4, 4))
+        return scan, nj.TimeAxis(0.0, 1 / 64, 100), nj.VolumeGrid([-0.125] * 2 + [0.375],
+                                                                   [0.125] * 2 + [0.625],
+                                                                   (3, 3, 3))
+
+    k32 = kernels.sampled_kernel(*geometry(), n_samples=1, cache=tmp_path)
+    assert not k32.info["cached"] and np.asarray(k32.values).dtype == np.float32
+    with jax.enable_x64(True):  # a float64 run, asked for by name
+        k64 = kernels.sampled_kernel(*geometry(), n_samples=1, cache=tmp_path)
+        assert not k64.info["cached"] and np.asarray(k64.values).dtype == np.float64
+    again = kernels.sampled_kernel(*geometry(), n_samples=1, cache=tmp_path)
+    assert again.info["cached"] and np.asarray(again.values).dtype == np.float32
+
+
 def test_wiener_is_the_exact_circulant_tikhonov_solution():
     K = RNG.random((5, 5, 3))
     G = gram.GramOperator(K, (4, 4, 3))

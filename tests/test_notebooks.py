@@ -48,27 +48,39 @@ async def _execute(path, slots):
         return nb, time.perf_counter() - t0, None
 
 
-async def _execute_all(paths):
-    slots = asyncio.Semaphore(2)
-    done = await asyncio.gather(*(_execute(p, slots) for p in paths))
-    return {p.stem: r for p, r in zip(paths, done, strict=True)}
+_RESULTS: dict = {}
 
 
-@pytest.fixture(scope="module")
-def executed():
-    """Every notebook executed at the small size, two kernels at a time (one event loop): a
-    kernel spends much of its time importing and compiling on one core, so two overlap well
-    on 2 cores."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("NLOSJAX_NB_SMALL", "1")
-        mp.setenv("NLOSJAX_PROGRESS", "0")
-        mp.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
-        return asyncio.run(_execute_all(NOTEBOOKS))
+def _run(path):
+    """Execute one notebook at the small size (once per session)."""
+    if path.stem not in _RESULTS:
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setenv("NLOSJAX_NB_SMALL", "1")
+            mp.setenv("NLOSJAX_PROGRESS", "0")
+            mp.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
+            _RESULTS[path.stem] = asyncio.run(_execute(path, asyncio.Semaphore(1)))
+    return _RESULTS[path.stem]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
-def test_notebook_executes(path, executed):
-    nb, elapsed, error = executed[path.stem]
+def test_notebook_code_compiles(path):
+    """Every code cell is valid Python (IPython magics aside): the cheap check of the notebooks
+    that are executed only with ``-m slow``."""
+    nb = nbformat.read(path, as_version=4)
+    for i, cell in enumerate(nb.cells):
+        if cell.cell_type == "code":
+            src = "\n".join(line for line in cell.source.splitlines()
+                            if not line.lstrip().startswith(("%", "!")))
+            compile(src, f"{path.name}[cell {i}]", "exec")
+
+
+# the quickstart runs in the default suite; the other notebooks (30-60 s each on 2 cores) with
+# -m slow
+@pytest.mark.parametrize("path", [p if p.stem == "01_quickstart" else
+                                  pytest.param(p, marks=pytest.mark.slow) for p in NOTEBOOKS],
+                         ids=[p.stem for p in NOTEBOOKS])
+def test_notebook_executes(path):
+    nb, elapsed, error = _run(path)
     if error is not None:
         raise error
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs]
@@ -78,6 +90,5 @@ def test_notebook_executes(path, executed):
     text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
     assert "notebook ran in" in text
     # at the small size every notebook is quick; a slow one means the size switch broke
-    # (two run at a time, so the bound is the sum of two)
     assert elapsed < 200, f"{path.name} took {elapsed:.0f} s at the small size"
     print(f"{path.name}: {elapsed:.1f} s")

@@ -61,7 +61,8 @@ def test_separable_proxes_closed_forms():
     assert not s.value(-jnp.ones(3)) < np.inf
 
 
-@pytest.mark.parametrize("isotropic", [True, False])
+# the isotropic case costs 28 s on 2 cores: slow (the anisotropic one stays in the default run)
+@pytest.mark.parametrize("isotropic", [pytest.param(True, marks=pytest.mark.slow), False])
 def test_tv_prox_against_brute_force(isotropic):
     v = jnp.asarray(RNG.random((3, 3, 2)))
     tv = P.TV(1.0, isotropic=isotropic, iterations=3000)

@@ -142,6 +142,7 @@ def test_a_second_cluster_batch_skips_finished_runs(sweep, client):
     assert res.exit_code == ExitCode.FAILED
 
 
+@pytest.mark.slow  # 9 s: starts its own local cluster (the sweep test keeps one in the default)
 def test_cli_cluster_local(sweep, capsys):
     """``nlosjax run --cluster local --workers 1``: a cluster of its own for the batch (every
     run finished before: skipped, so the worker runs no JAX, a cheap test)."""
@@ -222,6 +223,7 @@ def _remove_gate() -> None:
     batch._write_mips = getattr(batch._write_mips, "real", batch._write_mips)
 
 
+@pytest.mark.slow  # 10 s: kills a worker and waits for Dask to reschedule
 def test_sweep_completes_when_a_worker_is_killed(tmp_path, client):
     cfg = write(tmp_path, TINY + GOOD, "tiny.yaml")
     out = tmp_path / "out"

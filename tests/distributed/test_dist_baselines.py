@@ -15,22 +15,22 @@ SOLVE32 = 1e-4
 
 
 @pytest.fixture(scope="module")
-def runs():
-    # two interpreters side by side (compilation is mostly single-threaded; 2 cores)
-    started = {part: Script("check_baselines.py", part, devices=8) for part in ("grid", "solve")}
-    yield started
-    for s in started.values():
+def grid_result():
+    s = Script("check_baselines.py", "grid", devices=8)
+    try:
+        yield s.result()
+    finally:
         s.close()
 
 
 @pytest.fixture(scope="module")
-def grid_result(runs):
-    return runs["grid"].result()
-
-
-@pytest.fixture(scope="module")
-def solve_result(runs):
-    return runs["solve"].result()
+def solve_result():
+    # only the slow tests ask for it: the sharded full-operator solves run with -m slow
+    s = Script("check_baselines.py", "solve", devices=8)
+    try:
+        yield s.result()
+    finally:
+        s.close()
 
 
 @pytest.mark.parametrize("method", ["lct", "fk"])
@@ -72,6 +72,7 @@ def test_planner_sizes_a_512_scan(grid_result):
     assert r["complex_bytes"] == 1024**3 * 8  # complex64: 8 GiB per complex array
 
 
+@pytest.mark.slow  # a second 8-device interpreter (15-30 s on 2 cores)
 @pytest.mark.parametrize("method", ["full-cg", "full-fista"])
 def test_full_operator_solves_on_a_sharded_measurement(solve_result, method):
     assert solve_result[method] < SOLVE32

@@ -117,6 +117,7 @@ def test_gram_convolution_against_explicit_gram_reports_error(falloff):
     assert err_shift > 1.5 * err
 
 
+@pytest.mark.slow  # 14 s on 2 cores
 def test_small_wall_breaks_assumption_and_is_reported():
     small = nj.Scan.confocal(nj.Scan.grid((0.0, 0.0), 0.1, (6, 6)))
     wide = nj.Scan.confocal(nj.Scan.grid((0.0, 0.0), 2.0, (16, 16)))
@@ -320,6 +321,7 @@ def test_fitted_kernel_beats_sampled_in_the_operator_sense():
         assert err(fitted, density) < err(sampled, density)
 
 
+@pytest.mark.slow  # 9 s on 2 cores (the plain fitted-kernel test stays)
 def test_fitted_kernel_with_per_depth_gain_fits_better():
     plain = kernels.fitted_kernel(SCAN, TIME, GRID, n_probes=6, max_steps=10, cache=False)
     gained = kernels.fitted_kernel(SCAN, TIME, GRID, n_probes=6, max_steps=10, cache=False,

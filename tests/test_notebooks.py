@@ -74,11 +74,10 @@ def test_notebook_code_compiles(path):
             compile(src, f"{path.name}[cell {i}]", "exec")
 
 
-# the quickstart runs in the default suite; the other notebooks (30-60 s each on 2 cores) with
-# -m slow
-@pytest.mark.parametrize("path", [p if p.stem == "01_quickstart" else
-                                  pytest.param(p, marks=pytest.mark.slow) for p in NOTEBOOKS],
-                         ids=[p.stem for p in NOTEBOOKS])
+# executing a notebook costs 30-60 s on 2 cores: they run with -m slow; the default suite
+# checks that they are stripped and that their code compiles
+@pytest.mark.slow
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_executes(path):
     nb, elapsed, error = _run(path)
     if error is not None:

@@ -194,9 +194,10 @@ def test_exhaustive_equals_explicit_pairs(interp):
              nj.backproject_data(pairs, TIME, y, GRID, **opts))
 
 
-# a single laser runs the exhaustive code path again (7 s): it runs with -m slow
-@pytest.mark.parametrize("kind", [pytest.param(k, marks=pytest.mark.slow) if k == "single_laser"
-                                  else k for k in KINDS])
+# confocal and exhaustive cover the two chunking code paths; a single laser (the exhaustive path
+# again) and arbitrary pairs (7-8 s each) run with -m slow
+@pytest.mark.parametrize("kind", [k if k in ("confocal", "exhaustive") else
+                                  pytest.param(k, marks=pytest.mark.slow) for k in KINDS])
 def test_results_independent_of_chunk_sizes(kind):
     scan = make_scan(kind)
     rho = RNG.random(GRID.shape)

@@ -23,10 +23,11 @@ RTOL32 = 1e-6
 def _brute_prox(prior, v, t):
     """argmin ½‖x − v‖² + t·Γ(x) by L-BFGS-B (bounds for the indicators)."""
     x0 = np.asarray(v).ravel()
+    # compiled once: the minimiser calls it thousands of times (eager, 29 s a test)
+    objective = jax.jit(lambda x: 0.5 * jnp.sum((x - v) ** 2) + t * prior.value(x))
 
     def f(x):
-        x = jnp.asarray(x.reshape(v.shape))
-        return float(0.5 * jnp.sum((x - v) ** 2) + t * prior.value(x))
+        return float(objective(jnp.asarray(x.reshape(v.shape), v.dtype)))
 
     bounds = None
     if isinstance(prior, P.Sum) and any(isinstance(p, P.NonNeg) for p in prior.terms):
@@ -61,8 +62,7 @@ def test_separable_proxes_closed_forms():
     assert not s.value(-jnp.ones(3)) < np.inf
 
 
-# the isotropic case costs 28 s on 2 cores: slow (the anisotropic one stays in the default run)
-@pytest.mark.parametrize("isotropic", [pytest.param(True, marks=pytest.mark.slow), False])
+@pytest.mark.parametrize("isotropic", [True, False])
 def test_tv_prox_against_brute_force(isotropic):
     v = jnp.asarray(RNG.random((3, 3, 2)))
     tv = P.TV(1.0, isotropic=isotropic, iterations=3000)

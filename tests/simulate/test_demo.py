@@ -15,6 +15,7 @@ SMALL = dataclasses.replace(demo.DemoConfig(), scan_points=12, grid_shape=(16, 1
                             n_samples=8000)
 
 
+@pytest.mark.slow  # every method end to end, 40-55 s on 2 cores (the cheap demo tests stay)
 def test_demo_runs_every_method_and_writes_outputs(tmp_path):
     out = demo.run_demo(tmp_path / "d", SMALL, verbose=False)
     reconstruction._load_methods()

@@ -37,9 +37,11 @@ def test_version_and_python_m(capsys):
     r = subprocess.run([sys.executable, "-m", "nlosjax", "--version"], capture_output=True,
                        text=True, timeout=120, env=env, cwd=ROOT)
     assert r.returncode == 0 and r.stdout.strip() == f"nlosjax {nj.__version__}"
-    r = subprocess.run([sys.executable, "-m", "nlosjax", "reconstruct"], capture_output=True,
-                       text=True, timeout=120, env=env, cwd=ROOT)
-    assert r.returncode == ExitCode.USAGE and "required" in r.stderr and r.stdout == ""
+    # (one interpreter is enough: argparse's usage error, in process, is exit 2 on stderr)
+    with pytest.raises(SystemExit) as exc:
+        main(["reconstruct"])
+    out = capsys.readouterr()
+    assert exc.value.code == ExitCode.USAGE and "required" in out.err and out.out == ""
 
 
 def test_exit_codes_are_distinct_and_documented_everywhere(capsys):

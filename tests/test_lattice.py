@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import nlosjax as nj
-from nlosjax.baselines import confocal_lattice, fast_confocal_backproject, fk, lct
+from nlosjax.baselines import confocal_lattice, fast_confocal_backproject, lct
 from nlosjax.lattice import find_lattice, infer_lattice
 
 
@@ -84,7 +84,7 @@ def test_grid_methods_take_bare_points_in_any_order():
     perm = np.random.default_rng(2).permutation(n)
     shuf, _ = _capture(perm)
     assert shuf.scan.grid_shape is None
-    for f in (lct, fk):
+    for f in (lct,):  # f-k shares the lattice code (tests/baselines: bare points, both)
         a = np.asarray(f(ref, grid))
         b = np.asarray(f(shuf, grid))
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6 * np.abs(a).max())

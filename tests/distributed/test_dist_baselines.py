@@ -14,23 +14,24 @@ F64 = 1e-10  # the float64 LCT / f-k runs (asked for by name in check_baselines.
 SOLVE32 = 1e-4
 
 
-@pytest.fixture(scope="module")
-def grid_result():
-    s = Script("check_baselines.py", "grid", devices=8)
+def _part(part):
+    """The result of one part of check_baselines.py in an 8-device interpreter (reaped after)."""
+    s = Script("check_baselines.py", part, devices=8)
     try:
         yield s.result()
     finally:
         s.close()
+
+
+@pytest.fixture(scope="module")
+def grid_result():
+    yield from _part("grid")
 
 
 @pytest.fixture(scope="module")
 def solve_result():
     # only the slow tests ask for it: the sharded full-operator solves run with -m slow
-    s = Script("check_baselines.py", "solve", devices=8)
-    try:
-        yield s.result()
-    finally:
-        s.close()
+    yield from _part("solve")
 
 
 @pytest.mark.parametrize("method", ["lct", "fk"])

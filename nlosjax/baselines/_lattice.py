@@ -37,24 +37,20 @@ class ConfocalLattice:
     ----------
     shape : (n_x, n_y)
     origin : (x0, y0)
-        Position (m) of lattice point ``(0, 0)`` (after any flip, so that the pitch is > 0).
+        Position (m) of lattice node ``(0, 0)``, the smallest coordinates (pitches are > 0).
     pitch : (dx, dy)
         Point spacing (m), > 0.
     z_wall : float
         Depth (m) of the wall plane.
-    flip : (bool, bool)
-        Whether the scan's x (y) index runs towards decreasing coordinates; the data are
-        reversed along that axis by :func:`lattice_data` (inferred lattices fold this into
-        ``order`` and keep it False).
     order : tuple of int or None
-        Pair index of each lattice node, x-major (``None``: the pairs already are).
+        Pair index of each lattice node, x-major with increasing coordinates (``None``: the
+        pairs already are); it also covers scans listed y-major or towards decreasing x, y.
     """
 
     shape: tuple[int, int]
     origin: tuple[float, float]
     pitch: tuple[float, float]
     z_wall: float
-    flip: tuple[bool, bool] = (False, False)
     order: tuple[int, ...] | None = None
 
     def axes(self):
@@ -101,7 +97,7 @@ def confocal_lattice(scan: Scan, name: str = "measurement.scan") -> ConfocalLatt
                          f"evenly spaced along {axis}; grid methods (LCT, f-k) need uniform "
                          "spacing (the voxel-driven methods take any points)")
     order = None if wl.is_identity else tuple(int(i) for i in wl.order)
-    return ConfocalLattice(wl.shape, wl.origin, wl.pitch, wl.z_wall, (False, False), order)
+    return ConfocalLattice(wl.shape, wl.origin, wl.pitch, wl.z_wall, order)
 
 
 def lattice_data(meas: Measurement, lat: ConfocalLattice):
@@ -109,12 +105,7 @@ def lattice_data(meas: Measurement, lat: ConfocalLattice):
     d = meas.data
     if lat.order is not None:
         d = jnp.take(d, np.asarray(lat.order), axis=0)
-    d = jnp.reshape(d, lat.shape + (meas.time.n_bins,))
-    if lat.flip[0]:
-        d = d[::-1]
-    if lat.flip[1]:
-        d = d[:, ::-1]
-    return d
+    return jnp.reshape(d, lat.shape + (meas.time.n_bins,))
 
 
 def lattice_grid(scan: Scan, time: TimeAxis, *, z_range=None, voxel_size=None,

@@ -147,7 +147,7 @@ def _check_grid(grid, z_wall):
 
 
 def _fft_lattice(scan, grid, lat=None):
-    """Per axis ``(pitch_fine, L_scan, L_vox, offset, flip)`` for ``lateral="fft"``, or a reason.
+    """Per axis ``(pitch_fine, L_scan, L_vox, offset)`` for ``lateral="fft"``, or a reason.
 
     ``lat``: the scan's :func:`confocal_lattice` (or the reason it has none), when known."""
     if lat is None:
@@ -234,7 +234,6 @@ class FastBackprojector(eqx.Module):
     scan_shape: tuple[int, int] = eqx.field(static=True)
     vox_shape: tuple[int, int, int] = eqx.field(static=True)
     steps: tuple[tuple[int, int], tuple[int, int]] = eqx.field(static=True)
-    flip: tuple[bool, bool] = eqx.field(static=True)
     info: tuple[tuple[str, float | str], ...] = eqx.field(static=True)
 
     def __call__(self, data):
@@ -316,10 +315,6 @@ def _apply(plan: FastBackprojector, data):
     if plan.order is not None:
         gh = gh[plan.order]
     gh = gh.T.reshape(F, n_sx, n_sy)
-    if plan.flip[0]:
-        gh = gh[:, ::-1]
-    if plan.flip[1]:
-        gh = gh[:, :, ::-1]
     gr, gi = jnp.real(gh), jnp.imag(gh)
     if plan.lateral == "matmul":
         br, bi = _lateral_matmul(gr, gi, plan)
@@ -533,7 +528,6 @@ def _build(xs, ys, z_w, t0, w, n_t, grid, falloff, interp, cosines, oversample, 
         return np.exp(2j * np.pi * ph)
 
     steps = ((1, 1), (1, 1))
-    flip = (False, False)
     if lateral == "matmul":
         cx = chirp(dx2) * keep_x[None]
         cy = np.swapaxes(chirp(dy2) * keep_y[None], 1, 2)  # (F, n_sy, n_vy)
@@ -542,7 +536,6 @@ def _build(xs, ys, z_w, t0, w, n_t, grid, falloff, interp, cosines, oversample, 
         mem = (cx.size + cy.size) * 3 * dt.itemsize
     else:
         axes, lat = fl
-        flip = lat.flip
         hats = []
         for a, (h, ls, lv, off) in enumerate(axes):
             n_vox_pos = (grid.shape[a] - 1) * lv + 1
@@ -565,7 +558,7 @@ def _build(xs, ys, z_w, t0, w, n_t, grid, falloff, interp, cosines, oversample, 
         u_weight=jnp.asarray(u, dt) if cosines else None, order=None, t0=t0, bin_width=w,
         n_bins=n_t, interp=interp, lateral=lateral, scan_shape=(len(xs), len(ys)),
         vox_shape=grid.shape,
-        steps=steps, flip=flip, info=info)
+        steps=steps, info=info)
 
 
 def fast_confocal_backproject(measurement: Measurement, grid: VolumeGrid, *,

@@ -157,6 +157,7 @@ def test_kernel_cache_roundtrip(tmp_path):
     np.testing.assert_allclose(k3.values, k1.values)
 
 
+@pytest.mark.slow  # 7 s: a float64 kernel besides the float32 one (the round trip stays default)
 def test_kernel_cache_is_per_dtype(tmp_path):
     """A kernel cached by a float32 run is not served to a float64 run of the same geometry
     (binary fractions: the same numbers in both precisions, so the geometry alone cannot tell
@@ -360,6 +361,7 @@ def test_reconstruct_full_cg_reports_iterations():
     assert np.unravel_index(int(np.argmax(np.asarray(r.albedo))), GRID.shape) == (2, 3, 2)
 
 
+@pytest.mark.slow  # 8 s: PSF masses at many depths, the measurement behind depth_power's docstring
 def test_measured_depth_powers():
     """The PSF mass falls with depth as the depth weights say (wide wall, centred points)."""
     t = nj.TimeAxis(0.0, 0.01, 300)

@@ -226,15 +226,20 @@ class FastBackprojector(eqx.Module):
     depth: tuple
     u_weight: jax.Array | None
     order: jax.Array | None
-    t0: float = eqx.field(static=True)
-    bin_width: float = eqx.field(static=True)
+    # arrays, not static fields: the compiled program depends on shapes only, so a plan for
+    # another time offset or grid placement of the same sizes (every PSF of a kernel, another
+    # capture of the same setup) reuses it
+    t0: jax.Array
+    bin_width: jax.Array
+    dq: jax.Array
+    q_start: jax.Array
     n_bins: int = eqx.field(static=True)
     interp: str = eqx.field(static=True)
     lateral: str = eqx.field(static=True)
     scan_shape: tuple[int, int] = eqx.field(static=True)
     vox_shape: tuple[int, int, int] = eqx.field(static=True)
     steps: tuple[tuple[int, int], tuple[int, int]] = eqx.field(static=True)
-    info: tuple[tuple[str, float | str], ...] = eqx.field(static=True)
+    info: tuple[tuple[str, float | str | int], ...] = eqx.field(static=True)
 
     def __call__(self, data):
         n = self.scan_shape[0] * self.scan_shape[1]
@@ -246,7 +251,7 @@ class FastBackprojector(eqx.Module):
     @property
     def stats(self) -> dict:
         """Sizes of the computation: ladder step and length, lateral route, memory."""
-        return dict(self.info)
+        return {**dict(self.info), "dq_m2": float(self.dq), "ladder_start_m2": float(self.q_start)}
 
 
 def _ladder_values(plan: FastBackprojector, data):
@@ -548,14 +553,14 @@ def _build(xs, ys, z_w, t0, w, n_t, grid, falloff, interp, cosines, oversample, 
         mem = (hats[0].size + hats[1].size) * 2 * dt.itemsize
     e = alpha[None, :] * np.exp(2j * np.pi * np.mod(np.multiply.outer((u - qs) / T, k), 1.0))
     centres = t0 + w * (np.arange(-1, n_t + 1) + 0.5)
-    info = (("lateral", lateral), ("dq_m2", dq), ("ladder_start_m2", qs), ("ladder_nodes", L),
-            ("frequencies", F), ("lateral_operator_mb", mem / 2**20),
-            ("oversample", oversample))
+    info = (("lateral", lateral), ("ladder_nodes", L), ("frequencies", F),
+            ("lateral_operator_mb", mem / 2**20), ("oversample", oversample))
     return FastBackprojector(
         q_ladder=jnp.asarray(q, dt), q_weight=jnp.asarray(weight, dt),
         bin_centres=jnp.asarray(centres, dt), lat_x=lat_x, lat_y=lat_y,
         depth=(jnp.asarray(e.real, dt), jnp.asarray(e.imag, dt)),
-        u_weight=jnp.asarray(u, dt) if cosines else None, order=None, t0=t0, bin_width=w,
+        u_weight=jnp.asarray(u, dt) if cosines else None, order=None, t0=jnp.asarray(t0, dt),
+        bin_width=jnp.asarray(w, dt), dq=jnp.asarray(dq, dt), q_start=jnp.asarray(qs, dt),
         n_bins=n_t, interp=interp, lateral=lateral, scan_shape=(len(xs), len(ys)),
         vox_shape=grid.shape,
         steps=steps, info=info)

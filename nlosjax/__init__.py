@@ -20,6 +20,8 @@ _EXPORTS = {
     "backproject_data": "nlosjax.operators",
     "reconstruct": "nlosjax.reconstruction",
     "Reconstruction": "nlosjax.reconstruction",
+    "plan": "nlosjax.plan",
+    "Plan": "nlosjax.plan",
     "default_grid": "nlosjax.grids",
     "reachable_bins": "nlosjax.grids",
     "load": "nlosjax.io",

@@ -170,10 +170,12 @@ def _reconstruct(args) -> int:
     import nlosjax as nj
     from nlosjax.io.volume import write_reconstruction
     from nlosjax.memory import parse_bytes
-    from nlosjax.reconstruction import check_method, check_options
+    from nlosjax.reconstruction import check_method, check_options, default_method
 
     # everything the command line alone decides is checked before the capture is read
     try:
+        if args.method is None:  # the library's default (it depends on no capture today)
+            args.method = default_method(None)[0]
         check_method(args.method)
     except ValueError as exc:
         raise CLIError(f"--method: {exc}") from exc
@@ -223,8 +225,9 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("reconstruct", help="reconstruct an albedo volume from a capture file",
                        epilog=_epilog(), formatter_class=argparse.RawDescriptionHelpFormatter)
     r.add_argument("input", help="capture file (any format nlosjax.load reads)")
-    r.add_argument("--method", default="fbp",
-                   help="reconstruction method (default: fbp), one of nlosjax.reconstruction."
+    r.add_argument("--method", default=None,
+                   help="reconstruction method (default: what nlosjax.reconstruct picks, "
+                        "gram-wiener), one of nlosjax.reconstruction."
                         "METHODS (bp, fbp, gram-wiener, gram-cg, lct, fk, ...; an unknown name "
                         "is a usage error that lists them all)")
     r.add_argument("--out", required=True,

@@ -25,7 +25,7 @@ from .memory import device_memory_limit, memory_budget, parse_bytes
 from .operators import backproject
 
 __all__ = ["Reconstruction", "reconstruct", "register_method", "METHODS", "method_names",
-           "check_method", "method_options"]
+           "check_method", "method_options", "default_method"]
 
 METHODS: dict[str, Callable[..., tuple[Any, dict]]] = {}
 
@@ -71,6 +71,16 @@ def check_options(method, options) -> None:
     if unknown:
         raise ValueError(f"options: method {method!r} does not take {sorted(unknown)}; it takes "
                          f"{sorted(accepted)}")
+
+
+def default_method(measurement: Measurement) -> tuple[str, str]:
+    """``(method, why)``: what ``method=None`` runs on this capture (``reconstruct``,
+    ``nlosjax.plan``)."""
+    del measurement  # every scan: the paper's method is the cheapest accurate least squares
+    return "gram-wiener", ("least squares by one backprojection and a Wiener deconvolution "
+                           "with the Gram kernel (paper §4): sharper than bp and fbp on the "
+                           "real captures, at about the cost of one backprojection, for any "
+                           "scan")
 
 
 def register_method(name: str):
@@ -159,7 +169,8 @@ def _data_devices(data):
     return device, 1 if replicated else len(devices)
 
 
-def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None, method: str = "fbp",
+def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
+                method: str | None = None,
                 *, crop_time: bool = True, max_shape=(128, 128, 128), memory_limit=None,
                 check_memory: bool = True, **options) -> Reconstruction:
     """Reconstruct an albedo volume from a measurement.
@@ -170,9 +181,10 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None, method
     grid : VolumeGrid, optional
         Voxel grid. Derived from the data when omitted (:func:`nlosjax.grids.default_grid`:
         the scan's lateral footprint, the depths the time window reaches, voxels of half a bin).
-    method : str
+    method : str, optional
         One of ``nlosjax.reconstruction.METHODS`` (``"bp"``, ``"fbp"``, and the methods of the
-        solver modules as they are imported).
+        solver modules as they are imported). ``None`` (default): :func:`default_method`
+        (``"gram-wiener"``); ``info["method_reason"]`` says why.
     crop_time : bool
         Drop the time bins that no voxel of the grid can reach before reconstructing.
     max_shape : tuple
@@ -211,6 +223,10 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None, method
         raise ValueError(
             f"measurement: expected a nlosjax.Measurement, got {type(measurement).__name__}"
         )
+    reason = "asked for"
+    if method is None:
+        method, why = default_method(measurement)
+        reason = f"method=None: {why}"
     fn = METHODS[check_method(method)]
     check_options(method, options)
     if not isinstance(check_memory, bool):
@@ -242,7 +258,7 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None, method
     if bins != (0, measurement.time.n_bins):
         measurement = measurement.crop_time(*bins)
     albedo, info = fn(measurement, grid, timer=timer, **options)
-    info = {"method": method, "grid_derived": derived, "time_bins": bins, **info,
+    info = {"method": method, "method_reason": reason, "grid_derived": derived, "time_bins": bins, **info,
             **({} if memory is None else {"memory": memory}),
             **timer.times, "time_total_s": _time.perf_counter() - t_start}
     return Reconstruction(albedo=albedo, grid=grid, info=info)

@@ -1,7 +1,9 @@
 """The package's layering: the core imports no edge, and no module-level import cycle exists.
 
 Core: the top-level modules of ``nlosjax`` (physics, operators, Gram, kernels, solvers).
-Backends: ``baselines`` (fast confocal, LCT, f-k) and ``distributed`` (sharded). Edges: ``io``,
+Backends: ``baselines`` (fast confocal, LCT, f-k) and ``distributed`` (sharded). Above both:
+``plan`` (``nlosjax.plan`` chooses the backend once per capture; it imports the core and the
+backends, no edge, and nothing in the core imports it). Edges: ``io``,
 ``simulate``, ``device``, ``config`` and the command line. The core must never import an edge,
 not even inside a function. It still reaches into the backends in a few places (choosing the
 fast or sharded path inside the core); those are listed in ``BACKEND_HOOKS`` and the test fails
@@ -16,6 +18,7 @@ from pathlib import Path
 PKG = Path(__file__).resolve().parents[1] / "nlosjax"
 EDGES = {"io", "simulate", "device", "config", "cli", "__main__"}
 BACKENDS = {"baselines", "distributed"}
+PLANNERS = {"plan"}
 # (core module, backend package) pairs that exist today (function-level imports)
 BACKEND_HOOKS = {("gram", "baselines"), ("deconv", "baselines"), ("deconv", "distributed"),
                  ("operators", "distributed"),
@@ -56,7 +59,7 @@ def _imports(path: Path, top_level_only: bool):
 
 
 def _core_modules():
-    return [p for p in sorted(PKG.glob("*.py")) if p.stem not in EDGES | {"__init__"}]
+    return [p for p in sorted(PKG.glob("*.py")) if p.stem not in EDGES | PLANNERS | {"__init__"}]
 
 
 def test_the_core_imports_no_edge_and_no_new_backend():
@@ -66,12 +69,18 @@ def test_the_core_imports_no_edge_and_no_new_backend():
             parts = mod.split(".")
             if len(parts) < 2:
                 continue
-            if parts[1] in EDGES:
+            if parts[1] in EDGES | PLANNERS:
                 bad.append(f"{path.name} imports {mod}")
             elif parts[1] in BACKENDS:
                 hooks.add((path.stem, parts[1]))
     assert not bad, bad
     assert hooks <= BACKEND_HOOKS, f"new core -> backend imports: {hooks - BACKEND_HOOKS}"
+
+
+def test_the_plan_imports_no_edge():
+    bad = [m for p in PLANNERS for m in _imports(PKG / f"{p}.py", top_level_only=False)
+           if len(m.split(".")) > 1 and m.split(".")[1] in EDGES]
+    assert not bad, bad
 
 
 def test_no_module_level_import_cycle():

@@ -128,7 +128,8 @@ class FKSetup:
         dt, grid, ds = self.dt, self.grid, self.ds
         # depth samples z_w + k·ds as bins of width ds; voxel averages on the grid
         src = self.lat.z_wall + ds * (np.arange(self.n[2] + 1) - 0.5)
-        z_edges = np.linspace(float(grid.lo[2]), float(grid.hi[2]), grid.shape[2] + 1)
+        z_edges = np.linspace(float(np.asarray(grid.lo)[2]), float(np.asarray(grid.hi)[2]),
+                              grid.shape[2] + 1)
         h = float(z_edges[1] - z_edges[0])
         vol = box_resample(vol * ds, jnp.asarray(src, dt), jnp.asarray(z_edges, dt)) / h
         albedo = lateral_resample(vol, self.lat, grid)

@@ -195,7 +195,8 @@ class LCTSetup:
         dt, grid, v_edges = self.dt, self.grid, self.v_edges
         dv = float(v_edges[1] - v_edges[0])
         # back to z: mean of rho over each voxel = (integral of R over its u-interval) / h
-        h = float(grid.hi[2] - grid.lo[2]) / grid.shape[2]
+        # host values (numpy): the plan calls this inside a traced function
+        h = float(np.asarray(grid.hi)[2] - np.asarray(grid.lo)[2]) / grid.shape[2]
         vol = box_resample(R * dv, jnp.asarray(v_edges, dt), jnp.asarray(self.u_edges, dt)) / h
         albedo = lateral_resample(vol, self.lat, grid)
         if not return_info:

@@ -1,0 +1,500 @@
+"""``nlosjax.plan``: decide once from the capture, then apply a pure function.
+
+``plan(measurement, grid=None, method=None, **options)`` runs on the host with concrete values
+and decides everything that depends on the capture's structure: the grid (when none is given),
+the time bins the grid can reach, whether the scan is a lattice (inferred from its points),
+which backprojection computes ``Aᵀi`` (the O(n³ log n) confocal one or the exact voxel-driven
+one), which Gram kernel, the FFT sizes, and how ``λ`` is chosen. It returns a :class:`Plan`.
+
+``plan(measurement)`` then returns the albedo. It is a pure function of the measurement's
+arrays — data, ``time.t0`` and the scan points — with the plan's structure fixed, so it works
+under ``jax.jit``, ``jax.grad`` and ``jax.vmap``, and another capture of the same shapes runs
+the same compiled program (:meth:`Plan.apply`).
+
+The planned methods are ``bp``, ``fbp``, ``gram-wiener``, ``lct`` and ``fk``; ``method=None``
+picks ``gram-wiener`` (least squares at about the cost of one backprojection, paper §4). The
+other registered methods (iterative priors, full-operator solves) are planned too but applied
+eagerly (``Plan.pure`` is False): use :func:`nlosjax.reconstruct` for them.
+
+This module sits above the core and the backends (:mod:`nlosjax.baselines`): it chooses the
+backend, the core never does.
+"""
+
+from __future__ import annotations
+
+import functools
+import time as _time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .geometry import Scan, VolumeGrid
+from .grids import default_grid, reachable_bins
+from .lattice import find_lattice
+from .measurement import Measurement
+from .operators import backproject_data
+from .reconstruction import default_method
+
+__all__ = ["Plan", "plan", "PURE_METHODS", "default_method"]
+
+PURE_METHODS = ("bp", "fbp", "gram-wiener", "lct", "fk")
+BACKPROJECTIONS = ("auto", "fast-confocal", "voxel")
+
+
+# ---------------------------------------------------------------------------------------------
+# traced-input helpers
+# ---------------------------------------------------------------------------------------------
+def _scan_arrays(scan: Scan):
+    """The array leaves of a scan (points and normals), without its static fields."""
+    return (scan.laser_points, scan.sensor_points, scan.laser_normals, scan.sensor_normals)
+
+
+def _with_arrays(template: Scan, arrays) -> Scan:
+    """``template`` with its points and normals replaced by ``arrays`` (traced or not)."""
+    lp, sp, ln, sn = arrays
+    return eqx.tree_at(lambda s: (s.laser_points, s.sensor_points, s.laser_normals,
+                                  s.sensor_normals), template, (lp, sp, ln, sn),
+                       is_leaf=lambda x: x is None)
+
+
+@jax.custom_jvp
+def _lattice_is_fixed(points):
+    return points
+
+
+@_lattice_is_fixed.defjvp
+def _lattice_is_fixed_jvp(primals, tangents):
+    raise ValueError(
+        "scan points: this plan's path (fast confocal backprojection, LCT or f-k) resamples "
+        "the lattice fixed when planning and has no derivative with respect to the scan "
+        "points; differentiate with respect to the data and t0 only (Plan.apply(data, t0, "
+        "scan) with jax.grad(..., argnums=(0, 1))), or plan with backprojection='voxel' for "
+        "the exact per-point derivative")
+
+
+def _guard_points(arrays):
+    """Raise under differentiation with respect to the scan points (lattice paths)."""
+    for a in arrays:
+        if a is not None:
+            _lattice_is_fixed(a)
+
+
+# ---------------------------------------------------------------------------------------------
+# programs: (static config captured in a closure, array pytree passed as an argument)
+# ---------------------------------------------------------------------------------------------
+def _crop(data, t0, start, stop, w):
+    return data[:, start:stop], t0 + start * w
+
+
+def _voxel_bp(cfg, arrays, data, t0, scan_arrays):
+    start, stop, template, time, grid, opts = cfg
+    d, t0c = _crop(data, t0, start, stop, arrays["bin_width"])
+    scan = _with_arrays(template, scan_arrays)
+    tm = eqx.tree_at(lambda t: (t.t0, t.bin_width), time,
+                     (jnp.asarray(t0c, time.t0.dtype), arrays["bin_width"]))
+    return backproject_data(scan, tm, d, grid, **opts)
+
+
+def _fast_bp(cfg, arrays, data, t0, scan_arrays):
+    start, stop = cfg[0], cfg[1]
+    from .baselines.fastbp import _apply
+
+    _guard_points(scan_arrays)
+    fbp = arrays["fbp"]
+    d, t0c = _crop(data, t0, start, stop, fbp.bin_width)
+    t0c = jnp.asarray(t0c, fbp.t0.dtype)
+    # the planned ladder, read at the bins of this capture's time origin
+    fbp = eqx.tree_at(lambda p: (p.t0, p.bin_centres), fbp,
+                      (t0c, fbp.bin_centres - fbp.t0 + t0c))
+    return _apply(fbp, d.astype(fbp.q_ladder.dtype))
+
+
+def _backprojection(kind, cfg, arrays, data, t0, scan_arrays):
+    fn = _fast_bp if kind == "fast-confocal" else _voxel_bp
+    return fn(cfg, arrays, data, t0, scan_arrays)
+
+
+def _apply_bp(cfg, arrays, data, t0, scan_arrays):
+    kind, bcfg = cfg
+    return _backprojection(kind, bcfg, arrays, data, t0, scan_arrays)
+
+
+def _apply_fbp(cfg, arrays, data, t0, scan_arrays):
+    from .filters import apply_filter
+
+    kind, bcfg, grid, filt, fopts = cfg
+    vol = _backprojection(kind, bcfg, arrays, data, t0, scan_arrays)
+    return apply_filter(filt, vol, grid, **dict(fopts))
+
+
+def _apply_wiener(cfg, arrays, data, t0, scan_arrays):
+    from .tuning import choose_wiener_lambda
+
+    kind, bcfg, rule, boundary, taper = cfg
+    G = arrays["G"]
+    b = _backprojection(kind, bcfg, arrays, data, t0, scan_arrays)
+    b = b.astype(G.kernel_hat.real.dtype)
+    if rule == "gcv":
+        # GCV picks λ from a discrete ladder: piecewise constant in the data, zero derivative
+        lam = jax.lax.stop_gradient(choose_wiener_lambda(G, jax.lax.stop_gradient(b))[0])
+    else:
+        lam = arrays["lam"]
+    return G.wiener(b, lam, boundary=boundary, taper=taper)
+
+
+def _apply_lct(cfg, arrays, data, t0, scan_arrays):
+    from .baselines.lct import _lct_core
+
+    st, order = cfg
+    _guard_points(scan_arrays)
+    d = data if order is None else jnp.take(data, arrays["order"], axis=0)
+    n_t = data.shape[1]
+    d = jnp.reshape(d, st.lat.shape + (n_t,))[:, :, st.k0:].astype(st.dt)
+    w = arrays["bin_width"]
+    edges = t0 + w * jnp.arange(st.k0, n_t + 1, dtype=st.dt)
+    src = (jnp.maximum(edges, 0.0) / 2) ** 2
+    _, v_edges, n0, w0, w1, inv = arrays["lct"]
+    R = _lct_core(d, src, v_edges, n0, w0, w1, inv, st.shape, st.n, st.power)
+    return st.finish(R, False)
+
+
+def _apply_fk(cfg, arrays, data, t0, scan_arrays):
+    from .baselines.fk import _fk_core
+
+    st, order = cfg
+    _guard_points(scan_arrays)
+    dt = st.dt
+    d = data if order is None else jnp.take(data, arrays["order"], axis=0)
+    d = jnp.reshape(d, st.lat.shape + (data.shape[1],))[:, :, st.drop:].astype(dt)
+    w = arrays["bin_width"]
+    # the planned sample grid, shifted by this capture's time origin (|phi| stays ~ds/2)
+    phi = (t0 + (st.drop + 0.5) * w) / 2 - st.n_pre * st.ds
+    m = st.n[2]
+    amp = jnp.sqrt(jnp.maximum(d, 0.0))
+    psi = jnp.concatenate([jnp.zeros(d.shape[:2] + (st.n_pre,), dt), amp], axis=-1)
+    if st.falloff:
+        s_true = st.ds * jnp.arange(m, dtype=dt) + phi
+        psi = psi * jnp.maximum(s_true, 0.0)[None, None, :]
+    fx, fy, fs, fz, _ = arrays["fk"]
+    phase = jnp.exp(-2j * jnp.pi * fs * phi).astype(st.cdt)
+    vol = _fk_core(psi, fx, fy, fs, fz, phase, st.shape, st.n, st.interp)
+    return st.finish(vol, False)
+
+
+_APPLY = {"bp": _apply_bp, "fbp": _apply_fbp, "gram-wiener": _apply_wiener,
+          "lct": _apply_lct, "fk": _apply_fk}
+
+
+# ---------------------------------------------------------------------------------------------
+# the plan
+# ---------------------------------------------------------------------------------------------
+class Plan:
+    """A reconstruction decided once for a capture: call it with a measurement.
+
+    Attributes
+    ----------
+    method : str
+    grid : VolumeGrid
+    bins : (start, stop)
+        The time bins kept (those the grid can reach).
+    options : dict
+        Every option of the method, defaults included.
+    info : dict
+        Each choice and why: ``method_reason``, ``grid_derived``, ``lattice``,
+        ``backprojection`` and ``backprojection_reason``, the kernel and its predicted error
+        (``kernel_error``: 1 − the share of the PSF energy one kernel captures), the
+        ``lambda_rule``, ``fft_shape``, and ``time_plan_s``.
+    pure : bool
+        Whether :meth:`apply` is a pure, jittable function (the methods of
+        :data:`PURE_METHODS`); otherwise calling the plan runs the method eagerly.
+    """
+
+    def __init__(self, method, grid, bins, n_bins, options, info, fn=None, arrays=None,
+                 eager=None):
+        self.method = method
+        self.grid = grid
+        self.bins = bins
+        self.n_bins = n_bins
+        self.options = options
+        self.info = info
+        self.pure = fn is not None
+        self._fn = fn
+        self._arrays = arrays
+        self._eager = eager
+
+    def __repr__(self):
+        return (f"Plan(method={self.method!r}, grid={self.grid.shape}, bins={self.bins}, "
+                f"backprojection={self.info.get('backprojection')!r}, pure={self.pure})")
+
+    def _check(self, data, scan_arrays):
+        if data.ndim != 2 or data.shape[1] != self.n_bins:
+            raise ValueError(f"measurement.data: this plan was made for (n_pairs, n_bins) = "
+                             f"(…, {self.n_bins}); got shape {tuple(data.shape)} (re-plan for "
+                             "another time window)")
+        n = scan_arrays[1].shape[0]
+        if self.info["n_sensors"] != n:
+            raise ValueError(f"measurement.scan: this plan was made for "
+                             f"{self.info['n_sensors']} sensor points, got {n} (re-plan)")
+
+    def apply(self, data, t0, scan: Scan):
+        """The albedo ``(n_x, n_y, n_z)`` from the transients ``(n_pairs, n_bins)``, the time
+        origin ``t0`` (m of path) and the scan (its points and normals; its static fields are
+        not read). Pure: jit, grad and vmap it."""
+        if not self.pure:
+            raise ValueError(f"method {self.method!r}: its plan is applied eagerly; call the "
+                             "plan with a Measurement (or use nlosjax.reconstruct)")
+        arrays = _scan_arrays(scan)
+        self._check(data, arrays)
+        return self._fn(self._arrays, data, jnp.asarray(t0, data.dtype), arrays)
+
+    def __call__(self, measurement: Measurement):
+        if not isinstance(measurement, Measurement):
+            raise ValueError(f"measurement: expected a nlosjax.Measurement, got "
+                             f"{type(measurement).__name__}")
+        if not self.pure:
+            return self._eager(measurement)
+        return self.apply(measurement.data, measurement.time.t0, measurement.scan)
+
+
+def _options_of(method, options):
+    import inspect
+
+    from .reconstruction import METHODS, check_options
+
+    check_options(method, options)
+    sig = inspect.signature(METHODS[method])
+    full = {k: p.default for k, p in sig.parameters.items()
+            if k not in ("meas", "grid", "timer") and p.default is not inspect.Parameter.empty}
+    full.update(options)
+    return full
+
+
+def _choose_backprojection(meas, grid, want, falloff, interp, cosines, lat):
+    """``(kind, why)`` for the backprojection of this capture onto ``grid``."""
+    if want not in BACKPROJECTIONS:
+        raise ValueError(f"backprojection: expected one of {BACKPROJECTIONS}, got {want!r}")
+    if want == "voxel":
+        return "voxel", "asked for (backprojection='voxel')"
+    reasons = []
+    if meas.scan.kind != "confocal":
+        reasons.append(f"the scan is {meas.scan.kind}, not confocal")
+    if lat is None:
+        reasons.append("the scan points form no regular lattice on a plane")
+    if falloff:
+        reasons.append("falloff=True (the fast path computes the alternative (A>0)ᵀi)")
+    if cosines:
+        reasons.append("cosines=True")
+    if interp not in ("linear", "nearest"):
+        reasons.append(f"interp={interp!r}")
+    if not reasons:
+        from .baselines import fast_backprojection_applies
+
+        if not fast_backprojection_applies(meas.scan, grid):
+            reasons.append("the grid is not in front of the wall plane")
+    if reasons:
+        if want == "fast-confocal":
+            raise ValueError("backprojection: the fast confocal backprojection does not apply: "
+                             + "; ".join(reasons))
+        return "voxel", "exact voxel-driven backprojection: " + "; ".join(reasons)
+    return "fast-confocal", ("confocal lattice on a planar wall: the O(n³ log n) backprojection "
+                             "by a convolution in (x, y, z²), within ~1 % of the exact one")
+
+
+def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str | None = None,
+         *, crop_time: bool = True, max_shape=(128, 128, 128), backprojection: str = "auto",
+         **options) -> Plan:
+    """Decide a reconstruction for this capture once; returns a :class:`Plan`.
+
+    Parameters
+    ----------
+    measurement : Measurement
+        The capture (its data is read only to choose ``λ`` when a fixed one is asked for by
+        ``lambda_rule="fixed"`` with GCV; otherwise only its geometry and shapes).
+    grid : VolumeGrid, optional
+        Voxel grid; derived from the capture when omitted (:func:`nlosjax.default_grid`).
+    method : str, optional
+        A registered method; ``None`` picks :func:`default_method` (``gram-wiener``).
+    crop_time : bool
+        Keep only the bins some voxel can reach.
+    max_shape : tuple
+        Upper bound on a derived grid's shape.
+    backprojection : {"auto", "fast-confocal", "voxel"}
+        For ``bp``, ``fbp`` and ``gram-wiener``: ``"auto"`` takes the fast confocal
+        backprojection where it applies (confocal lattice on a planar wall, ``falloff=False``,
+        no cosines), else the exact voxel-driven one; ``info`` says which and why.
+    **options
+        The method's options (as for :func:`nlosjax.reconstruct`). ``gram-wiener`` also takes
+        ``lambda_rule``: ``"apply"`` (default with ``snr="gcv"``: GCV runs inside the apply,
+        on each capture's backprojection, milliseconds) or ``"plan"`` (``λ`` chosen once on
+        this capture and fixed).
+
+    Returns
+    -------
+    Plan
+    """
+    from .reconstruction import check_method
+
+    t_start = _time.perf_counter()
+    if not isinstance(measurement, Measurement):
+        raise ValueError(f"measurement: expected a nlosjax.Measurement, got "
+                         f"{type(measurement).__name__}")
+    info = {}
+    if method is None:
+        method, why = default_method(measurement)
+        info["method_reason"] = f"method=None: {why}"
+    else:
+        info["method_reason"] = "asked for"
+    check_method(method)
+    lambda_rule = options.pop("lambda_rule", None)
+    opts = _options_of(method, options)
+    scan, time = measurement.scan, measurement.time
+    derived = grid is None
+    if derived:
+        grid = default_grid(scan, time, max_shape=max_shape)
+    elif not isinstance(grid, VolumeGrid):
+        raise ValueError(f"grid: expected a nlosjax.VolumeGrid or None, got {type(grid).__name__}")
+    bins = reachable_bins(scan, time, grid) if crop_time else (0, time.n_bins)
+    if bins[1] <= bins[0]:
+        raise ValueError("grid: no time bin of the measurement reaches this grid")
+    lat = find_lattice(scan.sensor_points) if scan.kind == "confocal" else None
+    info.update(method=method, grid_derived=derived, time_bins=bins,
+                n_sensors=int(scan.sensor_points.shape[0]),
+                lattice=None if lat is None else {"shape": tuple(lat.shape)})
+    n_bins = time.n_bins
+    if method not in PURE_METHODS:
+        def eager(m):
+            from .reconstruction import reconstruct
+
+            return reconstruct(m, grid, method, crop_time=crop_time, **options).albedo
+
+        info.update(pure=False, time_plan_s=_time.perf_counter() - t_start)
+        return Plan(method, grid, bins, n_bins, opts, info, eager=eager)
+    cropped = measurement if bins == (0, n_bins) else measurement.crop_time(*bins)
+    start, stop = bins
+    dt = measurement.data.dtype
+    arrays = {"bin_width": jnp.asarray(time.bin_width, dt)}
+    if method in ("lct", "fk"):
+        cfg = _plan_lattice_method(method, cropped, grid, opts, arrays, info)
+        fn = _compile(method, cfg, start, stop)
+    else:
+        falloff = bool(opts.get("falloff", False))
+        kind, why = _choose_backprojection(cropped, grid, backprojection, falloff,
+                                           opts.get("interp", "linear"),
+                                           bool(opts.get("cosines", False)), lat)
+        info.update(backprojection=kind, backprojection_reason=why)
+        bcfg = _plan_backprojection(kind, cropped, grid, opts, arrays, start, stop, dt)
+        if method == "bp":
+            cfg = (kind, bcfg)
+        elif method == "fbp":
+            fopts = {} if opts.get("sigma") is None else {"sigma": opts["sigma"]}
+            if opts["filter"] == "log" and opts.get("sigma") is None:
+                fopts = {"sigma": 2.0 * float(np.min(np.asarray(grid.voxel_size)))}
+                opts["sigma"] = fopts["sigma"]
+            cfg = (kind, bcfg, grid, opts["filter"], tuple(sorted(fopts.items())))
+        else:
+            cfg = _plan_wiener(kind, bcfg, cropped, measurement, grid, opts, arrays, info,
+                               lambda_rule)
+        fn = _compile(method, cfg, None, None)
+    info.update(pure=True, options=dict(opts), time_plan_s=_time.perf_counter() - t_start)
+    return Plan(method, grid, bins, n_bins, opts, info, fn=fn, arrays=arrays)
+
+
+def _compile(method, cfg, start, stop):
+    impl = _APPLY[method]
+    if start is None:
+        return jax.jit(functools.partial(impl, cfg))
+
+    def run(arrays, data, t0, scan_arrays):
+        d, t0c = _crop(data, t0, start, stop, arrays["bin_width"])
+        return impl(cfg, arrays, d, t0c, scan_arrays)
+
+    return jax.jit(run)
+
+
+def _plan_backprojection(kind, meas, grid, opts, arrays, start, stop, dt):
+    interp = opts.get("interp", "linear")
+    if kind == "fast-confocal":
+        from .baselines import fast_backprojector
+
+        arrays["fbp"] = fast_backprojector(meas.scan, meas.time, grid, falloff=False,
+                                           interp=interp, dtype=dt)
+        return (start, stop)
+    # the template keeps the scan's structure only: another file's grid_shape hint must not
+    # change the compiled program
+    scan = meas.scan
+    template = Scan(scan.kind, scan.laser_points, scan.sensor_points, scan.laser_normals,
+                    scan.sensor_normals, None)
+    bopts = dict(falloff=bool(opts.get("falloff", False)), interp=interp,
+                 cosines=bool(opts.get("cosines", False)), pair_chunk=opts.get("pair_chunk"))
+    return (start, stop, template, meas.time, grid, bopts)
+
+
+def _plan_wiener(kind, bcfg, meas, uncropped, grid, opts, arrays, info, lambda_rule):
+    from .deconv import _check_positive, gram_kernel, lambda_info
+    from .gram import BOUNDARIES
+
+    boundary, taper = opts["boundary"], _check_positive("taper", opts["taper"])
+    if boundary not in BOUNDARIES:
+        raise ValueError(f"boundary: expected one of {BOUNDARIES}, got {boundary!r}")
+    if taper > 1:
+        raise ValueError(f"taper: expected a fraction in (0, 1], got {taper}")
+    falloff = bool(opts["falloff"])
+    k = gram_kernel(meas, grid, opts["kernel"], falloff=falloff, interp=opts["interp"],
+                    kernel_options=opts.get("kernel_options"), pair_chunk=opts.get("pair_chunk"))
+    dt = meas.data.dtype
+    G = k.operator(grid, dtype=dt)
+    arrays["G"] = G
+    energy = k.info.get("energy_fraction")
+    info.update(kernel=k.method, fft_shape=G.fft_shape,
+                kernel_error=None if energy is None else float(1.0 - energy),
+                kernel_info={kk: v for kk, v in k.info.items() if not isinstance(v, list)})
+    snr = opts["snr"]
+    if lambda_rule not in (None, "apply", "plan"):
+        raise ValueError(f"lambda_rule: expected 'apply' or 'plan', got {lambda_rule!r}")
+    if isinstance(snr, str) and snr == "gcv" and lambda_rule != "plan":
+        info["lambda_rule"] = "gcv on each capture's backprojection, inside the apply"
+        return (kind, bcfg, "gcv", boundary, opts["taper"])
+    if isinstance(snr, str) and snr == "gcv":
+        from .tuning import choose_wiener_lambda
+
+        full = jax.jit(functools.partial(_backprojection, kind, bcfg))
+        b = full(arrays, uncropped.data, uncropped.time.t0, _scan_arrays(meas.scan))
+        lam = float(choose_wiener_lambda(G, b.astype(G.kernel_hat.real.dtype))[0])
+        info["lambda_rule"] = "gcv on the planning capture, fixed"
+    elif isinstance(snr, str):
+        raise ValueError(f"snr: expected a positive number or 'gcv', got {snr!r}")
+    else:
+        lam = 1.0 / _check_positive("snr", snr)
+        info["lambda_rule"] = "1/snr, fixed"
+    info.update(lambda_info(G, lam))
+    arrays["lam"] = jnp.asarray(lam, G.kernel_hat.real.dtype)
+    return (kind, bcfg, "fixed", boundary, opts["taper"])
+
+
+def _plan_lattice_method(method, meas, grid, opts, arrays, info):
+    from .baselines.lct import _confocal_input, lct_setup
+
+    if opts.get("nmo"):
+        raise ValueError(f"nmo: a plan of {method} needs a confocal capture; convert with "
+                         "nlosjax.baselines.nmo_to_confocal first, then plan")
+    _, lat = _confocal_input(meas, False)
+    order = None if lat.order is None else np.asarray(lat.order)
+    if order is not None:
+        arrays["order"] = jnp.asarray(order, jnp.int32)
+    info.update(backprojection=None, backprojection_reason=f"{method} resamples the lattice")
+    if method == "lct":
+        st = lct_setup(meas.scan, meas.time, lat, grid, snr=opts["snr"],
+                       falloff=opts["falloff"], interp=opts["interp"], n_v=opts["n_v"],
+                       dtype=opts.get("dtype"))
+        arrays["lct"] = st.arrays()
+        info["fft_shape"] = st.shape
+    else:
+        from .baselines.fk import fk_setup
+
+        st = fk_setup(meas.scan, meas.time, lat, grid, falloff=opts["falloff"],
+                      interp=opts["interp"], dtype=opts.get("dtype"))
+        arrays["fk"] = st.arrays()
+        info["fft_shape"] = st.shape
+    return (st, order)

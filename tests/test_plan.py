@@ -1,0 +1,229 @@
+"""nj.plan: decided once from the capture, applied as a pure function (jit, grad, vmap)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import nlosjax as nj
+from nlosjax.plan import PURE_METHODS, plan
+
+RNG = np.random.default_rng(7)
+GRID = nj.VolumeGrid([-0.2, -0.2, 0.25], [0.2, 0.2, 0.5], (8, 8, 6))
+TIME = nj.TimeAxis(0.0, 0.01, 140)
+NO_CACHE = {"kernel_options": {"cache": False}}
+
+
+def _points(n=10, shuffle=False, mirror=False, jitter=0.0):
+    g = np.asarray(nj.Scan.grid((0, 0), 0.6, (n, n)), np.float64)
+    if mirror:
+        g[:, 0] = -g[:, 0]
+    if shuffle:
+        g = g[RNG.permutation(len(g))]
+    if jitter:
+        g[:, :2] += RNG.uniform(-jitter, jitter, size=(len(g), 2))
+    return g
+
+
+def _capture(points, dtype=np.float32, time=TIME, noise=1e-3):
+    scan = nj.Scan.confocal(points)
+    rho = np.zeros(GRID.shape)
+    rho[3, 4, 2] = 1.0
+    rho[5, 2, 4] = 0.6
+    data = np.asarray(nj.forward(scan, time, GRID, rho, falloff=True), np.float64)
+    # a background floor (f-k's √ is then smooth at every sample) and its noise
+    data = data + noise * data.max() * (1.0 + RNG.random(data.shape))
+    return nj.Measurement(scan, time, data.astype(dtype))
+
+
+def _opts(method):
+    return NO_CACHE if method == "gram-wiener" else {}
+
+
+@pytest.fixture(scope="module")
+def capture():
+    return _capture(_points())
+
+
+@pytest.mark.parametrize("method", PURE_METHODS)
+def test_jit_and_vmap_equal_the_eager_apply_and_reconstruct(capture, method):
+    m = capture
+    p = plan(m, GRID, method, **_opts(method))
+    assert p.pure and p.method == method
+    eager = p(m)
+    jitted = jax.jit(lambda mm: p(mm))(m)
+    np.testing.assert_allclose(jitted, eager, rtol=1e-5, atol=1e-6 * float(jnp.abs(eager).max()))
+    # reconstruct (today's path) gives the same volume where it takes the same backprojection
+    kw = {"fast_bp": p.info["backprojection"] == "fast-confocal"} if method == "gram-wiener" \
+        else {}
+    if method in ("bp", "fbp") and p.info["backprojection"] == "fast-confocal":
+        ref = p(m)  # reconstruct's bp is voxel-driven; compared below with backprojection=voxel
+        pv = plan(m, GRID, method, backprojection="voxel")
+        ref_v = nj.reconstruct(m, GRID, method).albedo
+        np.testing.assert_allclose(pv(m), ref_v, rtol=1e-5, atol=1e-5 * float(jnp.abs(ref_v).max()))
+        # the fast path is within its stated ~1 % (2 % here, a coarse 8x8x6 grid)
+        assert float(jnp.abs(ref - ref_v).max()) <= 0.03 * float(jnp.abs(ref_v).max())
+    else:
+        ref = nj.reconstruct(m, GRID, method, **kw, **_opts(method)).albedo
+        np.testing.assert_allclose(eager, ref, rtol=1e-4, atol=1e-4 * float(jnp.abs(ref).max()))
+    # vmap over a batch of transients: each item equals its own apply
+    batch = jnp.stack([m.data, 0.5 * m.data[::-1] + m.data])
+    out = jax.vmap(lambda d: p.apply(d, m.time.t0, m.scan))(batch)
+    for i in range(2):
+        one = p.apply(batch[i], m.time.t0, m.scan)
+        np.testing.assert_allclose(out[i], one, rtol=1e-4, atol=1e-5 * float(jnp.abs(one).max()))
+
+
+def test_another_capture_of_the_same_shapes_does_not_recompile(capture):
+    m = capture
+    p = plan(m, GRID, "gram-wiener", **NO_CACHE)
+    p(m)
+    size = p._fn._cache_size()
+    other = nj.Measurement(nj.Scan.confocal(_points(), grid_shape=(10, 10)),
+                           nj.TimeAxis(0.003, 0.01, 140), m.data[::-1] * 2.0, {"file": "b"})
+    p(other)
+    jax.jit(lambda mm: p(mm))(other)
+    assert p._fn._cache_size() == size
+
+
+def test_default_method_and_info_say_why():
+    # coarse bins: the derived grid (voxels of half a bin) stays small
+    capture = _capture(_points(), time=nj.TimeAxis(0.0, 0.08, 20))
+    p = plan(capture, **NO_CACHE)
+    assert p.grid.shape[0] <= 16
+    assert p.method == "gram-wiener" and "method=None" in p.info["method_reason"]
+    assert p.info["grid_derived"] and p.info["lattice"] == {"shape": (10, 10)}
+    assert p.info["backprojection"] == "fast-confocal"
+    assert "lattice" in p.info["backprojection_reason"]
+    assert 0.0 <= p.info["kernel_error"] < 1.0 and p.info["lambda_rule"].startswith("gcv")
+    r = nj.reconstruct(capture, p.grid, **NO_CACHE)
+    assert r.info["method"] == "gram-wiener" and "method=None" in r.info["method_reason"]
+    np.testing.assert_allclose(p(capture), r.albedo, rtol=1e-4,
+                               atol=1e-4 * float(jnp.abs(r.albedo).max()))
+
+
+@pytest.mark.parametrize("how", ["shuffle", "mirror"])
+def test_lattice_inferred_from_shuffled_and_mirrored_points(how):
+    m = _capture(_points(**{how: True}), noise=0.0)
+    ref = _capture(_points(), noise=0.0)
+    for method in ("bp", "lct"):
+        p = plan(m, GRID, method)
+        assert p.info["lattice"] == {"shape": (10, 10)}
+        np.testing.assert_allclose(p(m), plan(ref, GRID, method)(ref), rtol=1e-4,
+                                   atol=1e-4 * float(jnp.abs(p(m)).max()))
+
+
+def test_irregular_points_plan_the_general_path_and_lattice_methods_refuse():
+    m = _capture(_points(jitter=0.01))
+    p = plan(m, GRID, "bp")
+    assert p.info["lattice"] is None and p.info["backprojection"] == "voxel"
+    assert "no regular lattice" in p.info["backprojection_reason"]
+    ref = nj.backproject(m, GRID, falloff=False)  # float32: the crop rounds t0 differently
+    np.testing.assert_allclose(p(m), ref, rtol=1e-5, atol=2e-5 * float(jnp.abs(ref).max()))
+    for method in ("lct", "fk"):
+        with pytest.raises(ValueError, match="scan"):
+            plan(m, GRID, method)
+    with pytest.raises(ValueError, match="no regular lattice"):
+        plan(m, GRID, "bp", backprojection="fast-confocal")
+
+
+def _loss_weights(shape):
+    return jnp.asarray(RNG.normal(size=shape))
+
+
+@pytest.mark.float64  # central differences of re-planned reconstructions
+@pytest.mark.parametrize("method,bp_kind", [("bp", "voxel"), ("fbp", "voxel"),
+                                            ("gram-wiener", "voxel"), ("fk", "auto")])
+def test_gradients_equal_finite_differences_of_a_replanned_reconstruct(method, bp_kind):
+    # t0 = 2 mm, not 0: f-k puts the wall at sample round((t0 + w/2)/w), a tie at t0 = 0
+    m = _capture(_points(8), dtype=np.float64, time=nj.TimeAxis(0.002, 0.01, TIME.n_bins))
+    opts = {}
+    if method == "gram-wiener":
+        # the kernel is part of the plan's structure: the re-planned runs reuse it (a sampled
+        # kernel re-calibrated at t0 ± h moves with the bins' phase, a change of structure)
+        from nlosjax.kernels import sampled_kernel
+
+        kern = sampled_kernel(m.scan, m.time.crop(*nj.reachable_bins(m.scan, m.time, GRID)),
+                              GRID, cache=False, fast_bp=False)
+        opts = {"snr": 1e3, "kernel": kern}
+    if method != "fk":
+        opts["backprojection"] = bp_kind
+    p = plan(m, GRID, method, **opts)
+    W = _loss_weights(GRID.shape)
+
+    def loss(data, t0, scan):
+        return jnp.sum(W * p.apply(data, t0, scan))
+
+    g_d, g_t0 = jax.grad(loss, argnums=(0, 1))(m.data, m.time.t0, m.scan)
+    assert float(jnp.abs(g_d).max()) > 0 and float(jnp.abs(g_t0)) > 0
+
+    def replanned(meas):
+        return float(jnp.sum(W * plan(meas, GRID, method, **opts)(meas)))
+
+    # data: along a random direction. bp, fbp and a fixed-λ Wiener are linear in it (central
+    # differences exact to rounding); f-k is |F(√i)|², curved: at this step its central
+    # difference is within 3e-4 of the limit (1e-3 → 7 %, 1e-7 → rounding noise, measured)
+    v = jnp.asarray(RNG.normal(size=m.data.shape))
+    eps = 1e-5 * float(jnp.abs(m.data).max())
+    fd = (replanned(m.with_data(m.data + eps * v)) - replanned(m.with_data(m.data - eps * v)))
+    np.testing.assert_allclose(float(jnp.vdot(g_d, v)), fd / (2 * eps),
+                               rtol=2e-3 if method == "fk" else 1e-6)
+    # t0: a shift far under one bin keeps the planned structure
+    h = 1e-6
+
+    def shifted(dt0):
+        return nj.Measurement(m.scan, nj.TimeAxis(float(m.time.t0) + dt0, 0.01, TIME.n_bins),
+                              m.data)
+
+    fd = (replanned(shifted(h)) - replanned(shifted(-h))) / (2 * h)
+    np.testing.assert_allclose(float(g_t0), fd, rtol=1e-4)
+    if bp_kind == "voxel" and method != "fk":  # the exact per-point derivative
+        g_s = jax.grad(loss, argnums=2)(m.data, m.time.t0, m.scan)
+        dx = float(jnp.sum(g_s.sensor_points[:, 0]))  # a translation of the lattice in x
+
+        def moved(d):
+            pts = np.asarray(m.scan.sensor_points) + np.array([d, 0.0, 0.0])
+            return replanned(nj.Measurement(nj.Scan.confocal(pts), m.time, m.data))
+
+        fd = (moved(h) - moved(-h)) / (2 * h)
+        np.testing.assert_allclose(dx, fd, rtol=1e-4)
+
+
+@pytest.mark.float64
+def test_fast_path_t0_gradient_and_scan_point_guard():
+    m = _capture(_points(8), dtype=np.float64)
+    p = plan(m, GRID, "bp")
+    assert p.info["backprojection"] == "fast-confocal"
+    W = _loss_weights(GRID.shape)
+
+    def loss(data, t0, scan):
+        return jnp.sum(W * p.apply(data, t0, scan))
+
+    g_t0 = jax.grad(loss, argnums=1)(m.data, m.time.t0, m.scan)
+    h = 1e-6
+    fd = (loss(m.data, m.time.t0 + h, m.scan) - loss(m.data, m.time.t0 - h, m.scan)) / (2 * h)
+    assert float(jnp.abs(g_t0)) > 0
+    np.testing.assert_allclose(float(g_t0), float(fd), rtol=1e-4)
+    with pytest.raises(ValueError, match="backprojection='voxel'"):
+        jax.grad(loss, argnums=2)(m.data, m.time.t0, m.scan)
+
+
+def test_plan_refuses_a_capture_of_other_shapes(capture):
+    p = plan(capture, GRID, "bp")
+    short = nj.Measurement(capture.scan, nj.TimeAxis(0.0, 0.01, 100), capture.data[:, :100])
+    with pytest.raises(ValueError, match="n_bins"):
+        p(short)
+    with pytest.raises(ValueError, match="backprojection: expected"):
+        plan(capture, GRID, "bp", backprojection="fastest")
+    with pytest.raises(ValueError, match="options"):
+        plan(capture, GRID, "bp", snr=3)
+
+
+def test_methods_without_a_pure_apply_are_planned_eagerly(capture):
+    p = plan(capture, GRID, "gram-fista", max_steps=5, l1=1e-3, **NO_CACHE)
+    assert not p.pure and p.info["pure"] is False
+    assert p(capture).shape == GRID.shape
+    with pytest.raises(ValueError, match="eagerly"):
+        p.apply(capture.data, capture.time.t0, capture.scan)

@@ -14,6 +14,9 @@ RNG = np.random.default_rng(7)
 GRID = nj.VolumeGrid([-0.2, -0.2, 0.25], [0.2, 0.2, 0.5], (8, 8, 6))
 TIME = nj.TimeAxis(0.0, 0.01, 140)
 NO_CACHE = {"kernel_options": {"cache": False}}
+# the jit/grad/vmap tests need a fixed Gram kernel, not an accurate one: the analytic kernel
+# costs a second less than a calibration per test
+ANALYTIC = {"kernel": "analytic"}
 
 
 def _points(n=10, shuffle=False, mirror=False, jitter=0.0):
@@ -39,7 +42,7 @@ def _capture(points, dtype=np.float32, time=TIME, noise=1e-3):
 
 
 def _opts(method):
-    return NO_CACHE if method == "gram-wiener" else {}
+    return ANALYTIC if method == "gram-wiener" else {}
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +81,7 @@ def test_jit_and_vmap_equal_the_eager_apply_and_reconstruct(capture, method):
 
 def test_another_capture_of_the_same_shapes_does_not_recompile(capture):
     m = capture
-    p = plan(m, GRID, "gram-wiener", **NO_CACHE)
+    p = plan(m, GRID, "gram-wiener", **ANALYTIC)
     p(m)
     size = p._fn._cache_size()
     other = nj.Measurement(nj.Scan.confocal(_points(), grid_shape=(10, 10)),
@@ -143,10 +146,9 @@ def test_gradients_equal_finite_differences_of_a_replanned_reconstruct(method, b
     if method == "gram-wiener":
         # the kernel is part of the plan's structure: the re-planned runs reuse it (a sampled
         # kernel re-calibrated at t0 ± h moves with the bins' phase, a change of structure)
-        from nlosjax.kernels import sampled_kernel
+        from nlosjax.analytic import analytic_kernel
 
-        kern = sampled_kernel(m.scan, m.time.crop(*nj.reachable_bins(m.scan, m.time, GRID)),
-                              GRID, cache=False, fast_bp=False)
+        kern = analytic_kernel(m.scan, m.time, GRID)
         opts = {"snr": 1e3, "kernel": kern}
     if method != "fk":
         opts["backprojection"] = bp_kind
@@ -222,7 +224,7 @@ def test_plan_refuses_a_capture_of_other_shapes(capture):
 
 
 def test_methods_without_a_pure_apply_are_planned_eagerly(capture):
-    p = plan(capture, GRID, "gram-fista", max_steps=5, l1=1e-3, **NO_CACHE)
+    p = plan(capture, GRID, "gram-fista", max_steps=5, l1=1e-3, **ANALYTIC)
     assert not p.pure and p.info["pure"] is False
     assert p(capture).shape == GRID.shape
     with pytest.raises(ValueError, match="eagerly"):

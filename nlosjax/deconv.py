@@ -25,6 +25,7 @@ import jax.numpy as jnp
 from .geometry import VolumeGrid
 from .gram import BOUNDARIES, GramOperator, wiener_floor
 from .kernels import Kernel, analytic_kernel, fitted_kernel, sampled_kernel
+from .linops import GramLinearOperator, MeasurementOperator
 from .linsolve import cg_normal, lsmr
 from .measurement import Measurement
 from .operators import backproject, backproject_data, forward
@@ -78,8 +79,8 @@ def gram_cg(G: GramOperator, b, rtol, max_steps, x0=None, solver="lsmr"):
     ``solver="lsmr"`` (default): LSMR on ``G`` (stable in float32). ``solver="cg"``: CG on
     ``GᵀG ρ = Gᵀb`` preconditioned with the circulant inverse (:meth:`GramOperator.precondition`).
     """
-    if solver == "lsmr":
-        return lsmr(G, b, b, rtol=rtol, max_steps=max_steps, x0=x0)
+    if solver == "lsmr":  # the exact adjoint, not an autodiff transpose
+        return lsmr(GramLinearOperator(G), b, b, rtol=rtol, max_steps=max_steps, x0=x0)
     return cg_normal(G.normal, G.adjoint(b), rtol=rtol, max_steps=max_steps, x0=x0,
                      preconditioner=G.precondition)
 
@@ -116,6 +117,9 @@ def _full_run(scan, time, grid, data, x0, rtol, *, interp, max_steps, pair_chunk
         return forward(scan, time, grid, x, **opts)
 
     if solver == "lsmr":
+        if mesh is None:  # A with its hand-written exact transpose (the backprojection)
+            A = MeasurementOperator(scan, time, grid, falloff=True, interp=interp,
+                                    pair_chunk=pair_chunk, dtype=data.dtype)
         return lsmr(A, data, x_like, rtol=rtol, max_steps=max_steps, x0=x0)
 
     def normal(x):

@@ -86,7 +86,11 @@ def lstsq_cg(A, b, x_like, *, rtol=1e-6, max_steps=100):
 
 
 def lsmr(A, b, x_like, *, rtol=1e-4, max_steps=50, x0=None):
-    """``argmin ‖A x − b‖₂`` with lineax LSMR (``A`` a linear function, ``Aᵀ`` by autodiff).
+    """``argmin ‖A x − b‖₂`` with lineax LSMR.
+
+    ``A`` is a ``lineax.AbstractLinearOperator`` (its own ``.T``: e.g.
+    :class:`nlosjax.linops.MeasurementOperator`, whose transpose is the hand-written exact
+    backprojection) or a linear function (its transpose then by autodiff).
 
     LSMR works with ``A`` rather than ``AᵀA``, so its conditioning is ``cond(A)``, not its
     square: it stays stable in float32 where CG on the normal equations breaks down. Stopping
@@ -98,6 +102,9 @@ def lsmr(A, b, x_like, *, rtol=1e-4, max_steps=50, x0=None):
     ``max_steps`` nor the condition limit), ``breakdown`` (non-finite output, replaced by the
     start point).
     """
+    op = A if isinstance(A, lx.AbstractLinearOperator) else None
+    if op is not None:
+        A = op.mv
     if jax.config.jax_enable_x64 and b.dtype == jnp.float32:
         # lineax's LSMR mixes Python-float constants (float64 under x64) into float32
         # selects; run such problems in float64 and hand back float32
@@ -109,7 +116,8 @@ def lsmr(A, b, x_like, *, rtol=1e-4, max_steps=50, x0=None):
     bnorm = _norm(b)
     bsafe = jnp.where(bnorm > 0, bnorm, 1.0)
     struct = jax.ShapeDtypeStruct(x_like.shape, x_like.dtype)
-    op = lx.FunctionLinearOperator(A, struct)
+    if op is None:
+        op = lx.FunctionLinearOperator(A, struct)
     options = {} if x0 is None else {"y0": x0 / bsafe}
     # tolerances in b's dtype: Python floats become float64 under x64 and lineax then mixes
     # dtypes on float32 problems
@@ -120,9 +128,9 @@ def lsmr(A, b, x_like, *, rtol=1e-4, max_steps=50, x0=None):
     start = jnp.zeros_like(x_like) if x0 is None else options["y0"]
     y = jnp.where(breakdown, start, sol.value)
     r = b / bsafe - A(y)
-    At = jax.linear_transpose(A, x_like)
-    atb = jnp.linalg.norm(At(b / bsafe)[0])
-    normal = jnp.linalg.norm(At(r)[0]) / jnp.where(atb > 0, atb, 1.0)
+    At = op.transpose().mv
+    atb = jnp.linalg.norm(At(b / bsafe))
+    normal = jnp.linalg.norm(At(r)) / jnp.where(atb > 0, atb, 1.0)
     converged = (sol.result == lx.RESULTS.successful) & (sol.stats["num_steps"] < max_steps)
     return y * bsafe, {"iterations": sol.stats["num_steps"],
                        "relative_residual": jnp.where(bnorm > 0, jnp.linalg.norm(r), 0.0),

@@ -11,7 +11,8 @@ arrays — data, ``time.t0`` and the scan points — with the plan's structure f
 under ``jax.jit``, ``jax.grad`` and ``jax.vmap``, and another capture of the same shapes runs
 the same compiled program (:meth:`Plan.apply`).
 
-The planned methods are ``bp``, ``fbp``, ``gram-wiener``, ``lct`` and ``fk``; ``method=None``
+The planned methods are ``bp``, ``fbp``, ``gram-wiener``, ``gram-cg`` (differentiated through
+its solution, not its iterations), ``lct`` and ``fk``; ``method=None``
 picks ``gram-wiener`` (least squares at about the cost of one backprojection, paper §4). The
 other registered methods (iterative priors, full-operator solves) are planned too but applied
 eagerly (``Plan.pure`` is False): use :func:`nlosjax.reconstruct` for them.
@@ -39,7 +40,7 @@ from .reconstruction import default_method
 
 __all__ = ["Plan", "plan", "PURE_METHODS", "default_method"]
 
-PURE_METHODS = ("bp", "fbp", "gram-wiener", "lct", "fk")
+PURE_METHODS = ("bp", "fbp", "gram-wiener", "gram-cg", "lct", "fk")
 BACKPROJECTIONS = ("auto", "fast-confocal", "voxel")
 
 
@@ -144,6 +145,23 @@ def _apply_wiener(cfg, arrays, data, t0, scan_arrays):
     return G.wiener(b, lam, boundary=boundary, taper=taper)
 
 
+def _apply_gram_cg(cfg, arrays, data, t0, scan_arrays):
+    from .deconv import gram_cg
+
+    kind, bcfg, rtol, max_steps, solver, warm = cfg
+    G = arrays["G"]
+    b = _backprojection(kind, bcfg, arrays, data, t0, scan_arrays).astype(G.kernel_hat.real.dtype)
+    x0 = None
+    if warm is not None:
+        from .tuning import choose_wiener_lambda
+
+        lam = jax.lax.stop_gradient(choose_wiener_lambda(G, jax.lax.stop_gradient(b))[0]) \
+            if warm == "gcv" else arrays["lam"]
+        x0 = jax.lax.stop_gradient(G.wiener(b, lam, boundary="edge", taper=0.5))
+    # lineax differentiates the solve through its solution (implicit), not its iterations
+    return gram_cg(G, b, rtol, max_steps, x0, solver)[0]
+
+
 def _apply_lct(cfg, arrays, data, t0, scan_arrays):
     from .baselines.lct import _lct_core
 
@@ -184,6 +202,7 @@ def _apply_fk(cfg, arrays, data, t0, scan_arrays):
 
 
 _APPLY = {"bp": _apply_bp, "fbp": _apply_fbp, "gram-wiener": _apply_wiener,
+          "gram-cg": _apply_gram_cg,
           "lct": _apply_lct, "fk": _apply_fk}
 
 
@@ -304,7 +323,7 @@ def _choose_backprojection(meas, grid, want, falloff, interp, cosines, lat):
 
 def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str | None = None,
          *, crop_time: bool = True, max_shape=(128, 128, 128), backprojection: str = "auto",
-         **options) -> Plan:
+         memory_limit=None, check_memory: bool = True, **options) -> Plan:
     """Decide a reconstruction for this capture once; returns a :class:`Plan`.
 
     Parameters
@@ -320,6 +339,10 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
         Keep only the bins some voxel can reach.
     max_shape : tuple
         Upper bound on a derived grid's shape.
+    memory_limit, check_memory
+        As for :func:`nlosjax.reconstruct`: the run's peak memory is estimated from the shapes
+        (milliseconds) and a request that would not fit is refused before anything is built
+        (:class:`nlosjax.memory.MemoryPlanError`, naming the remedies); ``info["memory"]``.
     backprojection : {"auto", "fast-confocal", "voxel"}
         For ``bp``, ``fbp`` and ``gram-wiener``: ``"auto"`` takes the fast confocal
         backprojection where it applies (confocal lattice on a planar wall, ``falloff=False``,
@@ -334,7 +357,7 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
     -------
     Plan
     """
-    from .reconstruction import check_method
+    from .reconstruction import check_memory_fits, check_method
 
     t_start = _time.perf_counter()
     if not isinstance(measurement, Measurement):
@@ -358,6 +381,11 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
     bins = reachable_bins(scan, time, grid) if crop_time else (0, time.n_bins)
     if bins[1] <= bins[0]:
         raise ValueError("grid: no time bin of the measurement reaches this grid")
+    if not isinstance(check_memory, bool):
+        raise ValueError(f"check_memory: expected True or False, got {check_memory!r}")
+    if check_memory:
+        info["memory"] = check_memory_fits(measurement, grid, bins, method, options,
+                                           memory_limit, derived)
     lat = find_lattice(scan.sensor_points) if scan.kind == "confocal" else None
     info.update(method=method, grid_derived=derived, time_bins=bins,
                 n_sensors=int(scan.sensor_points.shape[0]),
@@ -393,9 +421,11 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
                 fopts = {"sigma": 2.0 * float(np.min(np.asarray(grid.voxel_size)))}
                 opts["sigma"] = fopts["sigma"]
             cfg = (kind, bcfg, grid, opts["filter"], tuple(sorted(fopts.items())))
-        else:
+        elif method == "gram-wiener":
             cfg = _plan_wiener(kind, bcfg, cropped, measurement, grid, opts, arrays, info,
                                lambda_rule)
+        else:
+            cfg = _plan_gram_cg(kind, bcfg, cropped, grid, opts, arrays, info)
         fn = _compile(method, cfg, None, None)
     info.update(pure=True, options=dict(opts), time_plan_s=_time.perf_counter() - t_start)
     return Plan(method, grid, bins, n_bins, opts, info, fn=fn, arrays=arrays)
@@ -432,7 +462,7 @@ def _plan_backprojection(kind, meas, grid, opts, arrays, start, stop, dt):
 
 
 def _plan_wiener(kind, bcfg, meas, uncropped, grid, opts, arrays, info, lambda_rule):
-    from .deconv import _check_positive, gram_kernel, lambda_info
+    from .deconv import _check_positive, lambda_info
     from .gram import BOUNDARIES
 
     boundary, taper = opts["boundary"], _check_positive("taper", opts["taper"])
@@ -440,16 +470,7 @@ def _plan_wiener(kind, bcfg, meas, uncropped, grid, opts, arrays, info, lambda_r
         raise ValueError(f"boundary: expected one of {BOUNDARIES}, got {boundary!r}")
     if taper > 1:
         raise ValueError(f"taper: expected a fraction in (0, 1], got {taper}")
-    falloff = bool(opts["falloff"])
-    k = gram_kernel(meas, grid, opts["kernel"], falloff=falloff, interp=opts["interp"],
-                    kernel_options=opts.get("kernel_options"), pair_chunk=opts.get("pair_chunk"))
-    dt = meas.data.dtype
-    G = k.operator(grid, dtype=dt)
-    arrays["G"] = G
-    energy = k.info.get("energy_fraction")
-    info.update(kernel=k.method, fft_shape=G.fft_shape,
-                kernel_error=None if energy is None else float(1.0 - energy),
-                kernel_info={kk: v for kk, v in k.info.items() if not isinstance(v, list)})
+    G = _plan_kernel(meas, grid, opts, arrays, info)
     snr = opts["snr"]
     if lambda_rule not in (None, "apply", "plan"):
         raise ValueError(f"lambda_rule: expected 'apply' or 'plan', got {lambda_rule!r}")
@@ -471,6 +492,44 @@ def _plan_wiener(kind, bcfg, meas, uncropped, grid, opts, arrays, info, lambda_r
     info.update(lambda_info(G, lam))
     arrays["lam"] = jnp.asarray(lam, G.kernel_hat.real.dtype)
     return (kind, bcfg, "fixed", boundary, opts["taper"])
+
+
+def _plan_kernel(meas, grid, opts, arrays, info):
+    from .deconv import gram_kernel
+
+    k = gram_kernel(meas, grid, opts["kernel"], falloff=bool(opts["falloff"]),
+                    interp=opts["interp"], kernel_options=opts.get("kernel_options"),
+                    pair_chunk=opts.get("pair_chunk"))
+    G = k.operator(grid, dtype=meas.data.dtype)
+    arrays["G"] = G
+    energy = k.info.get("energy_fraction")
+    info.update(kernel=k.method, fft_shape=G.fft_shape,
+                kernel_error=None if energy is None else float(1.0 - energy),
+                kernel_info={kk: v for kk, v in k.info.items() if not isinstance(v, list)})
+    return G
+
+
+def _plan_gram_cg(kind, bcfg, meas, grid, opts, arrays, info):
+    from .deconv import SOLVERS, _check_positive
+
+    rtol = _check_positive("rtol", opts["rtol"])
+    if opts["solver"] not in SOLVERS:
+        raise ValueError(f"solver: expected one of {SOLVERS}, got {opts['solver']!r}")
+    warm = opts["warm_start"]
+    if warm not in (None, "wiener"):
+        raise ValueError(f"warm_start: expected None or 'wiener', got {warm!r}")
+    G = _plan_kernel(meas, grid, opts, arrays, info)
+    if warm == "wiener":
+        snr = opts["snr"]
+        if isinstance(snr, str) and snr == "gcv":
+            warm = "gcv"
+        else:
+            arrays["lam"] = jnp.asarray(1.0 / _check_positive("snr", snr),
+                                        G.kernel_hat.real.dtype)
+            warm = "fixed"
+    info["solver"] = (f"{opts['solver']} on the Gram operator (its exact adjoint), rtol {rtol}, "
+                      f"at most {int(opts['max_steps'])} steps; gradients through the solution")
+    return (kind, bcfg, rtol, int(opts["max_steps"]), opts["solver"], warm)
 
 
 def _plan_lattice_method(method, meas, grid, opts, arrays, info):

@@ -169,6 +169,23 @@ def _data_devices(data):
     return device, 1 if replicated else len(devices)
 
 
+def check_memory_fits(measurement: Measurement, grid: VolumeGrid, bins, method: str,
+                      options: dict, memory_limit=None, grid_derived: bool = False) -> dict:
+    """The memory estimate of running ``method`` on ``measurement`` (bins ``bins``) into
+    ``grid`` as ``info["memory"]``; raises :class:`nlosjax.memory.MemoryPlanError` (naming
+    the remedies) when it exceeds ``memory_limit`` (default: the device's)."""
+    if memory_limit is not None:
+        memory_limit = parse_bytes(memory_limit, "memory_limit")
+    device, n_shards = _data_devices(measurement.data)
+    limit = memory_limit if memory_limit is not None else device_memory_limit(device)
+    time_seen = measurement.time.crop(*bins) if tuple(bins) != (0, measurement.time.n_bins) \
+        else measurement.time
+    return memory_budget(measurement.scan, time_seen, grid, method, options,
+                         dtype=measurement.data.dtype, limit=limit, n_shards=n_shards,
+                         held_bins=measurement.time.n_bins,
+                         grid_derived=grid_derived).check().as_info()
+
+
 def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
                 method: str | None = None,
                 *, crop_time: bool = True, max_shape=(128, 128, 128), memory_limit=None,
@@ -247,14 +264,8 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
             raise ValueError("grid: no time bin of the measurement reaches this grid")
     memory = None
     if check_memory:  # before the crop: that copies the transient
-        device, n_shards = _data_devices(measurement.data)
-        limit = memory_limit if memory_limit is not None else device_memory_limit(device)
-        time_seen = measurement.time.crop(*bins) if bins != (0, measurement.time.n_bins) \
-            else measurement.time
-        memory = memory_budget(measurement.scan, time_seen, grid, method, options,
-                               dtype=measurement.data.dtype, limit=limit, n_shards=n_shards,
-                               held_bins=measurement.time.n_bins,
-                               grid_derived=derived).check().as_info()
+        memory = check_memory_fits(measurement, grid, bins, method, options, memory_limit,
+                                   derived)
     if bins != (0, measurement.time.n_bins):
         measurement = measurement.crop_time(*bins)
     albedo, info = fn(measurement, grid, timer=timer, **options)

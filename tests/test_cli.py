@@ -89,7 +89,9 @@ def test_unknown_method_and_options_are_usage_errors_before_the_file_is_read(tmp
     for name in ("bp", "fbp", "gram-wiener", "lct", "fk"):
         assert name in err
     assert main(["reconstruct", absent, "-o", "nosuch=1", "--out", out]) == ExitCode.USAGE
-    assert "--option: options: method 'fbp' does not take ['nosuch']" in capsys.readouterr().err
+    # without --method: the library's default method (gram-wiener) is the one checked
+    assert ("--option: options: method 'gram-wiener' does not take ['nosuch']"
+            in capsys.readouterr().err)
     assert main(["reconstruct", absent, "-o", "filter", "--out", out]) == ExitCode.USAGE
     assert "--option: expected KEY=VALUE, got 'filter'" in capsys.readouterr().err
     assert main(["reconstruct", absent, "--read", "=3", "--out", out]) == ExitCode.USAGE
@@ -110,7 +112,8 @@ def test_read_options_reach_the_reader(capture, tmp_path, capsys):
     assert rc == 0 and "bp: albedo (4, 4, 4)" in capsys.readouterr().out
     with h5py.File(out) as f:
         assert f["albedo"].shape == (4, 4, 4)
-    rc = main(["reconstruct", str(capture), "--out", str(out), "--read", "bin_factor=2"])
+    rc = main(["reconstruct", str(capture), "--out", str(out), "--method", "bp",
+               "--read", "bin_factor=2"])
     assert rc == ExitCode.USAGE
     err = capsys.readouterr().err
     assert "--read:" in err and "the tal reader does not take ['bin_factor']; it takes" in err
@@ -124,7 +127,7 @@ def test_read_options_reach_the_reader(capture, tmp_path, capsys):
 
 def test_a_rejected_option_value_is_a_usage_error_on_stderr(capture, tmp_path, capsys):
     rc = main(["reconstruct", str(capture), "--out", str(tmp_path / "v.h5"), *GRID_ARGS,
-               "-o", "filter=sharpen"])
+               "--method", "fbp", "-o", "filter=sharpen"])
     assert rc == ExitCode.USAGE
     captured = capsys.readouterr()
     assert "nlosjax reconstruct: error: filter: expected one of" in captured.err

@@ -42,7 +42,7 @@ def _capture(points, dtype=np.float32, time=TIME, noise=1e-3):
 
 
 def _opts(method):
-    return ANALYTIC if method == "gram-wiener" else {}
+    return ANALYTIC if method.startswith("gram") else {}
 
 
 @pytest.fixture(scope="module")
@@ -57,9 +57,11 @@ def test_jit_and_vmap_equal_the_eager_apply_and_reconstruct(capture, method):
     assert p.pure and p.method == method
     eager = p(m)
     jitted = jax.jit(lambda mm: p(mm))(m)
-    np.testing.assert_allclose(jitted, eager, rtol=1e-5, atol=1e-6 * float(jnp.abs(eager).max()))
+    tol = 1e-3 if method == "gram-cg" else 1e-6
+    np.testing.assert_allclose(jitted, eager, rtol=max(tol, 1e-5),
+                               atol=tol * float(jnp.abs(eager).max()))
     # reconstruct (today's path) gives the same volume where it takes the same backprojection
-    kw = {"fast_bp": p.info["backprojection"] == "fast-confocal"} if method == "gram-wiener" \
+    kw = {"fast_bp": p.info["backprojection"] == "fast-confocal"} if method.startswith("gram") \
         else {}
     if method in ("bp", "fbp") and p.info["backprojection"] == "fast-confocal":
         ref = p(m)  # reconstruct's bp is voxel-driven; compared below with backprojection=voxel
@@ -70,13 +72,17 @@ def test_jit_and_vmap_equal_the_eager_apply_and_reconstruct(capture, method):
         assert float(jnp.abs(ref - ref_v).max()) <= 0.03 * float(jnp.abs(ref_v).max())
     else:
         ref = nj.reconstruct(m, GRID, method, **kw, **_opts(method)).albedo
-        np.testing.assert_allclose(eager, ref, rtol=1e-4, atol=1e-4 * float(jnp.abs(ref).max()))
+        # LSMR to rtol 1e-4 in float32: another fusion order moves the iterates by ~1e-4
+        tol = 1e-3 if method == "gram-cg" else 1e-4
+        np.testing.assert_allclose(eager, ref, rtol=tol, atol=tol * float(jnp.abs(ref).max()))
     # vmap over a batch of transients: each item equals its own apply
     batch = jnp.stack([m.data, 0.5 * m.data[::-1] + m.data])
     out = jax.vmap(lambda d: p.apply(d, m.time.t0, m.scan))(batch)
     for i in range(2):
         one = p.apply(batch[i], m.time.t0, m.scan)
-        np.testing.assert_allclose(out[i], one, rtol=1e-4, atol=1e-5 * float(jnp.abs(one).max()))
+        tol = 1e-3 if method == "gram-cg" else 1e-5
+        np.testing.assert_allclose(out[i], one, rtol=max(tol, 1e-4),
+                                   atol=tol * float(jnp.abs(one).max()))
 
 
 def test_another_capture_of_the_same_shapes_does_not_recompile(capture):
@@ -138,19 +144,24 @@ def _loss_weights(shape):
 
 @pytest.mark.float64  # central differences of re-planned reconstructions
 @pytest.mark.parametrize("method,bp_kind", [("bp", "voxel"), ("fbp", "voxel"),
-                                            ("gram-wiener", "voxel"), ("fk", "auto")])
+                                            ("gram-wiener", "voxel"), ("gram-cg", "voxel"),
+                                            ("fk", "auto")])
 def test_gradients_equal_finite_differences_of_a_replanned_reconstruct(method, bp_kind):
     # t0 = 2 mm, not 0: f-k puts the wall at sample round((t0 + w/2)/w), a tie at t0 = 0
     m = _capture(_points(8), dtype=np.float64, time=nj.TimeAxis(0.002, 0.01, TIME.n_bins))
     opts = {}
-    if method == "gram-wiener":
+    if method.startswith("gram"):
         # the kernel is part of the plan's structure: the re-planned runs reuse it (a sampled
         # kernel re-calibrated at t0 ± h moves with the bins' phase, a change of structure)
         from nlosjax.analytic import analytic_kernel
 
         kern = analytic_kernel(m.scan, m.time, GRID)
-        opts = {"snr": 1e3, "kernel": kern}
-    if method != "fk":
+        # gram-cg solved to 1e-12: its implicit gradient is that of the exact solution
+        opts = {"snr": 1e3, "kernel": kern} if method == "gram-wiener" else \
+            {"kernel": kern, "rtol": 1e-12, "max_steps": 2000}
+    if method == "fk":
+        opts["dtype"] = jnp.float64  # f-k computes in float32 unless asked
+    else:
         opts["backprojection"] = bp_kind
     p = plan(m, GRID, method, **opts)
     W = _loss_weights(GRID.shape)
@@ -229,3 +240,12 @@ def test_methods_without_a_pure_apply_are_planned_eagerly(capture):
     assert p(capture).shape == GRID.shape
     with pytest.raises(ValueError, match="eagerly"):
         p.apply(capture.data, capture.time.t0, capture.scan)
+
+
+def test_a_plan_that_would_not_fit_is_refused_before_anything_is_built(capture):
+    from nlosjax.memory import MemoryPlanError
+
+    with pytest.raises(MemoryPlanError, match="smaller grid|chunk|shard"):
+        plan(capture, GRID, "gram-wiener", memory_limit="100kB", **NO_CACHE)
+    p = plan(capture, GRID, "bp")
+    assert p.info["memory"]["estimate_bytes"] <= p.info["memory"]["limit_bytes"]

@@ -65,7 +65,6 @@ def sweep(tmp_path_factory, client):
     return cfg, root, local, dist
 
 
-@pytest.mark.slow  # a Dask cluster spun up and a 6-run sweep: 25 s on 2 cores
 def test_cluster_sweep_gives_the_local_results(sweep):
     cfg, root, local, dist = sweep
     # the two bogus runs, recorded not raised: exit status 1 (FAILED), whatever their number

@@ -164,7 +164,8 @@ def test_nlosjax_reconstruct_exits_4_with_the_remedy(tmp_path, capsys):
     # the same request with the check off would run; a bad size is a usage error
     assert main(["reconstruct", str(p), "--out", str(out), "--memory-limit", "much"]) == 2
     assert "--memory-limit: expected" in capsys.readouterr().err
-    assert main(["reconstruct", str(p), "--out", str(out), "--memory-limit", "1kB",
+    assert main(["reconstruct", str(p), "--method", "fbp", "--out", str(out),
+                 "--memory-limit", "1kB",
                  "--no-memory-check"]) == 0 and out.exists()
 
 

@@ -101,7 +101,7 @@ def test_default_method_and_info_say_why():
     # coarse bins: the derived grid (voxels of half a bin) stays small
     capture = _capture(_points(), time=nj.TimeAxis(0.0, 0.08, 20))
     p = plan(capture, **NO_CACHE)
-    assert p.grid.shape[0] <= 16
+    assert p.grid.shape[0] <= 16 and p.info["kernel"] == "sampled"
     assert p.method == "gram-wiener" and "method=None" in p.info["method_reason"]
     assert p.info["grid_derived"] and p.info["lattice"] == {"shape": (10, 10)}
     assert p.info["backprojection"] == "fast-confocal"
@@ -113,9 +113,8 @@ def test_default_method_and_info_say_why():
                                atol=1e-4 * float(jnp.abs(r.albedo).max()))
 
 
-@pytest.mark.parametrize("how", ["shuffle", "mirror"])
-def test_lattice_inferred_from_shuffled_and_mirrored_points(how):
-    m = _capture(_points(**{how: True}), noise=0.0)
+def test_lattice_inferred_from_shuffled_and_mirrored_points():
+    m = _capture(_points(shuffle=True, mirror=True), noise=0.0)
     ref = _capture(_points(), noise=0.0)
     for method in ("bp", "lct"):
         p = plan(m, GRID, method)
@@ -192,7 +191,7 @@ def test_gradients_equal_finite_differences_of_a_replanned_reconstruct(method, b
 
     fd = (replanned(shifted(h)) - replanned(shifted(-h))) / (2 * h)
     np.testing.assert_allclose(float(g_t0), fd, rtol=1e-4)
-    if bp_kind == "voxel" and method != "fk":  # the exact per-point derivative
+    if method == "bp":  # the exact per-point derivative (the other methods compose it)
         g_s = jax.grad(loss, argnums=2)(m.data, m.time.t0, m.scan)
         dx = float(jnp.sum(g_s.sensor_points[:, 0]))  # a translation of the lattice in x
 

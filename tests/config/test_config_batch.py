@@ -228,6 +228,8 @@ sys.exit(main(["run", sys.argv[1], "--out", sys.argv[2], "--no-report"]))
 """
 
 
+@pytest.mark.slow  # 16-38 s: a batch process killed mid-run and restarted (the interrupted-run
+# and damaged-output tests of this module stay in the default suite)
 def test_restart_after_a_killed_batch(tmp_path):
     """SIGKILL a batch process while it writes its second run: the restart skips the first run
     and redoes the second from a clean folder."""

@@ -65,6 +65,7 @@ def sweep(tmp_path_factory, client):
     return cfg, root, local, dist
 
 
+@pytest.mark.slow  # the 6-run sweep locally and on the cluster: 25-34 s on 2 cores
 def test_cluster_sweep_gives_the_local_results(sweep):
     cfg, root, local, dist = sweep
     # the two bogus runs, recorded not raised: exit status 1 (FAILED), whatever their number
@@ -123,6 +124,7 @@ def test_cluster_sweep_gives_the_local_results(sweep):
     assert not temp_files(root)
 
 
+@pytest.mark.slow  # needs the sweep (the default suite keeps the retried-error cluster run)
 def test_a_second_cluster_batch_skips_finished_runs(sweep, client):
     cfg, root, _, first = sweep
     out = root / "cluster"

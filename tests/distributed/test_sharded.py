@@ -26,8 +26,7 @@ def ops_result(scripts):
 
 @pytest.fixture(scope="module")
 def gram_result(scripts):
-    scripts["ops"]  # both were started together by the session fixture
-    return scripts["gram"].result()
+    return scripts["gram"].result()  # started on first use (slow tests only)
 
 
 @pytest.mark.parametrize("kind", ["confocal", "exhaustive"])
@@ -70,6 +69,7 @@ def test_memory_plan_suggests_a_sharding_that_fits(ops_result):
     assert fits and args_sharded < args_one / 4  # each device holds 1/8 of the data
 
 
+@pytest.mark.slow  # its own 8-device interpreter: 10-12 s (the sharded operators stay default)
 def test_gram_matches_single_device(gram_result):
     for k in ("call", "adjoint", "wiener", "wiener_edge", "repad_call"):
         assert gram_result[k] < GRAM_TOL, k
@@ -78,11 +78,13 @@ def test_gram_matches_single_device(gram_result):
         gram_result["repad_shapes"][1]
 
 
+@pytest.mark.slow  # the Gram script (see above)
 def test_gram_fft_is_distributed(gram_result):
     assert "all-to-all" in gram_result["hlo_gram"]
     assert "all-gather" not in gram_result["hlo_gram"]
 
 
+@pytest.mark.slow  # the Gram script (see above)
 @pytest.mark.parametrize("solver", ["ADMM", "FISTA"])
 def test_solvers_match_single_device(gram_result, solver):
     assert gram_result[solver] < SOLVER_TOL

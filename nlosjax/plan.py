@@ -329,8 +329,8 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
     Parameters
     ----------
     measurement : Measurement
-        The capture (its data is read only to choose ``λ`` when a fixed one is asked for by
-        ``lambda_rule="fixed"`` with GCV; otherwise only its geometry and shapes).
+        The capture. Only its geometry and shapes are read, and its data only to choose a fixed
+        ``λ`` by GCV (``lambda_rule="plan"``).
     grid : VolumeGrid, optional
         Voxel grid; derived from the capture when omitted (:func:`nlosjax.default_grid`).
     method : str, optional
@@ -372,6 +372,15 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
     check_method(method)
     lambda_rule = options.pop("lambda_rule", None)
     opts = _options_of(method, options)
+    if "fast_bp" in options:  # the gram-* methods' own switch, read as the plan's choice
+        asked = {"auto": "auto", True: "fast-confocal", False: "voxel"}.get(options["fast_bp"])
+        if asked is None:
+            raise ValueError(f"fast_bp: expected 'auto', True or False, got "
+                             f"{options['fast_bp']!r}")
+        if backprojection not in ("auto", asked):
+            raise ValueError(f"fast_bp={options['fast_bp']!r} contradicts "
+                             f"backprojection={backprojection!r}")
+        backprojection = asked
     scan, time = measurement.scan, measurement.time
     derived = grid is None
     if derived:

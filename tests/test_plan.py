@@ -248,3 +248,11 @@ def test_a_plan_that_would_not_fit_is_refused_before_anything_is_built(capture):
         plan(capture, GRID, "gram-wiener", memory_limit="100kB", **NO_CACHE)
     p = plan(capture, GRID, "bp")
     assert p.info["memory"]["estimate_bytes"] <= p.info["memory"]["limit_bytes"]
+
+
+def test_the_methods_fast_bp_switch_is_the_plans_backprojection(capture):
+    p = plan(capture, GRID, "gram-wiener", fast_bp=False, **ANALYTIC)
+    assert p.info["backprojection"] == "voxel"
+    with pytest.raises(ValueError, match="contradicts"):
+        plan(capture, GRID, "gram-wiener", fast_bp=False, backprojection="fast-confocal",
+             **ANALYTIC)

@@ -163,41 +163,26 @@ def _apply_gram_cg(cfg, arrays, data, t0, scan_arrays):
 
 
 def _apply_lct(cfg, arrays, data, t0, scan_arrays):
-    from .baselines.lct import _lct_core
+    from .baselines.lct import _lct_core, source_edges
 
-    st, order = cfg
+    st = cfg
     _guard_points(scan_arrays)
-    d = data if order is None else jnp.take(data, arrays["order"], axis=0)
-    n_t = data.shape[1]
-    d = jnp.reshape(d, st.lat.shape + (n_t,))[:, :, st.k0:].astype(st.dt)
-    w = arrays["bin_width"]
-    edges = t0 + w * jnp.arange(st.k0, n_t + 1, dtype=st.dt)
-    src = (jnp.maximum(edges, 0.0) / 2) ** 2
+    src = source_edges(t0, arrays["bin_width"], st.k0, data.shape[1], jnp).astype(st.dt)
     _, v_edges, n0, w0, w1, inv = arrays["lct"]
-    R = _lct_core(d, src, v_edges, n0, w0, w1, inv, st.shape, st.n, st.power)
+    R = _lct_core(st.data(data), src, v_edges, n0, w0, w1, inv, st.shape, st.n, st.power)
     return st.finish(R, False)
 
 
 def _apply_fk(cfg, arrays, data, t0, scan_arrays):
     from .baselines.fk import _fk_core
 
-    st, order = cfg
+    st = cfg
     _guard_points(scan_arrays)
-    dt = st.dt
-    d = data if order is None else jnp.take(data, arrays["order"], axis=0)
-    d = jnp.reshape(d, st.lat.shape + (data.shape[1],))[:, :, st.drop:].astype(dt)
-    w = arrays["bin_width"]
     # the planned sample grid, shifted by this capture's time origin (|phi| stays ~ds/2)
-    phi = (t0 + (st.drop + 0.5) * w) / 2 - st.n_pre * st.ds
-    m = st.n[2]
-    amp = jnp.sqrt(jnp.maximum(d, 0.0))
-    psi = jnp.concatenate([jnp.zeros(d.shape[:2] + (st.n_pre,), dt), amp], axis=-1)
-    if st.falloff:
-        s_true = st.ds * jnp.arange(m, dtype=dt) + phi
-        psi = psi * jnp.maximum(s_true, 0.0)[None, None, :]
+    phi = (t0 + (st.drop + 0.5) * arrays["bin_width"]) / 2 - st.n_pre * st.ds
     fx, fy, fs, fz, _ = arrays["fk"]
-    phase = jnp.exp(-2j * jnp.pi * fs * phi).astype(st.cdt)
-    vol = _fk_core(psi, fx, fy, fs, fz, phase, st.shape, st.n, st.interp)
+    phase = st.phase_for(phi, jnp).astype(st.cdt)
+    vol = _fk_core(st.psi(data, phi), fx, fy, fs, fz, phase, st.shape, st.n, st.interp)
     return st.finish(vol, False)
 
 
@@ -548,9 +533,6 @@ def _plan_lattice_method(method, meas, grid, opts, arrays, info):
         raise ValueError(f"nmo: a plan of {method} needs a confocal capture; convert with "
                          "nlosjax.baselines.nmo_to_confocal first, then plan")
     _, lat = _confocal_input(meas, False)
-    order = None if lat.order is None else np.asarray(lat.order)
-    if order is not None:
-        arrays["order"] = jnp.asarray(order, jnp.int32)
     info.update(backprojection=None, backprojection_reason=f"{method} resamples the lattice")
     if method == "lct":
         st = lct_setup(meas.scan, meas.time, lat, grid, snr=opts["snr"],
@@ -565,4 +547,4 @@ def _plan_lattice_method(method, meas, grid, opts, arrays, info):
                       interp=opts["interp"], dtype=opts.get("dtype"))
         arrays["fk"] = st.arrays()
         info["fft_shape"] = st.shape
-    return (st, order)
+    return st

@@ -100,12 +100,13 @@ def confocal_lattice(scan: Scan, name: str = "measurement.scan") -> ConfocalLatt
     return ConfocalLattice(wl.shape, wl.origin, wl.pitch, wl.z_wall, order)
 
 
-def lattice_data(meas: Measurement, lat: ConfocalLattice):
-    """Transients on the lattice, ``(n_x, n_y, n_bins)``, x-major with increasing coordinates."""
-    d = meas.data
+def lattice_data(meas, lat: ConfocalLattice):
+    """Transients on the lattice, ``(n_x, n_y, n_bins)``, x-major with increasing coordinates,
+    from a Measurement or its ``(n_pairs, n_bins)`` data array (traced or not)."""
+    d = meas.data if isinstance(meas, Measurement) else meas
     if lat.order is not None:
         d = jnp.take(d, np.asarray(lat.order), axis=0)
-    return jnp.reshape(d, lat.shape + (meas.time.n_bins,))
+    return jnp.reshape(d, lat.shape + (d.shape[-1],))
 
 
 def lattice_grid(scan: Scan, time: TimeAxis, *, z_range=None, voxel_size=None,

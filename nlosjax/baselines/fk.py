@@ -110,17 +110,24 @@ class FKSetup:
         return (jnp.asarray(self.fx, dt), jnp.asarray(self.fy, dt), jnp.asarray(self.fs, dt),
                 jnp.asarray(self.fz, dt), jnp.asarray(self.phase, self.cdt))
 
-    def psi(self, measurement):
+    def phase_for(self, phi, xp=np):
+        """``exp(−2πi f_s φ)``: the sub-sample time offset ``φ`` (m) as a phase."""
+        return xp.exp(-2j * np.pi * xp.asarray(self.fs) * phi)
+
+    def psi(self, measurement, phi=None):
         """Step 0 per column: the amplitude ``√(i·t²)`` with the wall at sample 0,
-        ``(N_x, N_y, M)``."""
+        ``(N_x, N_y, M)``, from a Measurement or its data array; ``phi`` (default the
+        setup's) may be traced (:mod:`nlosjax.plan`)."""
         dt = self.dt
         d = lattice_data(measurement, self.lat)[:, :, self.drop:].astype(dt)
         m = self.n[2]
-        s_true = self.ds * np.arange(m) + self.phi
+        phi = self.phi if phi is None else phi
+        xp = np if isinstance(phi, float) else jnp  # host float64 unless traced
+        s_true = self.ds * xp.arange(m) + phi
         amp = jnp.sqrt(jnp.maximum(d, 0.0))
         psi = jnp.concatenate([jnp.zeros(d.shape[:2] + (self.n_pre,), dt), amp], axis=-1)
         if self.falloff:
-            psi = psi * jnp.asarray(np.maximum(s_true, 0.0), dt)[None, None, :]
+            psi = psi * jnp.asarray(xp.maximum(s_true, 0.0), dt)[None, None, :]
         return psi
 
     def finish(self, vol, return_info):
@@ -163,7 +170,7 @@ def fk_setup(scan, time, lat, grid, *, falloff=True, interp="linear", dtype=None
     fy = np.fft.fftfreq(shape[1], lat.pitch[1])
     fs = np.fft.rfftfreq(shape[2], ds)
     fz = fs[1:M]  # positive output frequencies below Nyquist
-    phase = np.exp(-2j * np.pi * fs * phi)
+    phase = np.exp(-2j * np.pi * fs * phi)  # FKSetup.phase_for(phi)
     return FKSetup(lat, grid, dt, bool(falloff), interp, ds, n_pre, drop, phi, shape, fx, fy,
                    fs, fz, phase)
 

@@ -136,6 +136,13 @@ def _lct_core(d, src_edges, v_edges, n0, w0, w1, inv_snr, shape, n, power):
     return jnp.maximum(vol, 0.0)
 
 
+def source_edges(t0, w, k0: int, n_t: int, xp=np):
+    """``v = (p/2)²`` at the path edges of bins ``k0 .. n_t`` (m²), the resampling's source
+    grid; ``xp=jax.numpy`` for a traced ``t0`` (:mod:`nlosjax.plan`)."""
+    edges = t0 + w * xp.arange(k0, n_t + 1)
+    return (xp.maximum(edges, 0.0) / 2) ** 2
+
+
 def _v_ladder(lat, time, grid, n_v):
     t0, w, n_t = float(time.t0), float(time.bin_width), int(time.n_bins)
     t_end = t0 + n_t * w
@@ -187,7 +194,8 @@ class LCTSetup:
                 jnp.asarray(self.w1, dt), jnp.asarray(1.0 / self.snr, dt))
 
     def data(self, measurement):
-        """The transients on the lattice, bins ``k0 ..``: ``(N_x, N_y, n_t − k0)``."""
+        """The transients on the lattice, bins ``k0 ..``: ``(N_x, N_y, n_t − k0)``, from a
+        Measurement or its data array."""
         return lattice_data(measurement, self.lat)[:, :, self.k0:].astype(self.dt)
 
     def finish(self, R, return_info):
@@ -239,7 +247,7 @@ def lct_setup(scan, time, lat, grid, *, snr=0.1, falloff=True, interp="linear", 
     p_edges = t0 + w * np.arange(n_t + 1)
     k0 = int(np.searchsorted(p_edges, 0.0, side="right")) - 1
     k0 = max(k0, 0)
-    src = (np.maximum(p_edges[k0:], 0.0) / 2) ** 2
+    src = source_edges(t0, w, k0, n_t)
     n_x, n_y = lat.shape
     shape = (2 * n_x, 2 * n_y, 2 * n_v)
     n0, w0, w1 = _psf_indices(lat, dv, shape, interp)

@@ -95,4 +95,17 @@ refused = M.plan_backproject(big, tb, grid, limit=lim)
 out["plan_refused"] = [refused.fits, refused.suggestion]
 sharded = M.plan_backproject(big, tb, grid, mesh=D.make_mesh(8), strategy="pairs", limit=lim)
 out["plan_sharded"] = [sharded.fits, sharded.arguments_bytes, one.arguments_bytes]
+
+# nj.plan's pure apply with inputs sharded over pairs: the data, and the data and the points
+pm = nj.Measurement(scan, time, data)
+p_bp = nj.plan(pm, grid, "bp", backprojection="voxel")
+from jax.sharding import NamedSharding  # noqa: E402
+from jax.sharding import PartitionSpec as P  # noqa: E402
+
+sp = jax.device_put(scan.sensor_points, NamedSharding(mesh, P("d", None)))
+pm2 = nj.Measurement(nj.Scan.confocal(sp), time, meas.data)
+ref = p_bp(pm)
+out["plan_data_sharded"] = rel(p_bp(meas), ref)
+out["plan_data_points_sharded"] = rel(p_bp(pm2), ref)
+out["plan_jit_sharded"] = rel(jax.jit(p_bp)(pm2), ref)
 print(json.dumps(out))

@@ -45,6 +45,12 @@ def test_two_axis_mesh_and_padding(ops_result):
     assert ops_result["bp_2d"] < TOL and ops_result["fw_2d"] < TOL
 
 
+def test_plan_applies_to_inputs_sharded_over_pairs(ops_result):
+    # nj.plan's apply (jitted or not) with the data, and the data and the scan points, sharded
+    for k in ("plan_data_sharded", "plan_data_points_sharded", "plan_jit_sharded"):
+        assert ops_result[k] < TOL, k
+
+
 def test_sharded_measurement_dispatches_by_itself(ops_result):
     assert ops_result["meas_axis"] == "d"
     assert ops_result["meas_spec"].startswith(("PartitionSpec('d'", "P('d'"))

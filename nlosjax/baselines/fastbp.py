@@ -528,9 +528,15 @@ def _build(xs, ys, z_w, t0, w, n_t, grid, falloff, interp, cosines, oversample, 
         alpha[-1] = 1.0
     alpha /= L
 
-    def chirp(d2):  # (F, ...) exp(2πi k d2 / T), phases reduced in float64
+    # the chirps' cos/sin in the plan's dtype: the phases are reduced to [0, 1) in float64
+    # first, so float32 loses nothing the float32 plan keeps (2π·6e-8 rad), and the complex128
+    # exponential was 70 % of a kernel PSF's host time (SU, 64³: 1.8 of 2.6 s)
+    real = np.float32 if dt == jnp.float32 else np.float64
+
+    def chirp(d2):  # (F, ...) exp(2πi k d2 / T)
         ph = np.mod(np.multiply.outer(k, d2 / T), 1.0)
-        return np.exp(2j * np.pi * ph)
+        ang = (2 * np.pi * ph).astype(real)
+        return np.cos(ang) + 1j * np.sin(ang)
 
     steps = ((1, 1), (1, 1))
     if lateral == "matmul":

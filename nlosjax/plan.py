@@ -90,26 +90,22 @@ def _crop(data, t0, start, stop, w):
 
 
 def _voxel_bp(cfg, arrays, data, t0, scan_arrays):
-    start, stop, template, time, grid, opts = cfg
-    d, t0c = _crop(data, t0, start, stop, arrays["bin_width"])
+    template, time, grid, opts = cfg
     scan = _with_arrays(template, scan_arrays)
     tm = eqx.tree_at(lambda t: (t.t0, t.bin_width), time,
-                     (jnp.asarray(t0c, time.t0.dtype), arrays["bin_width"]))
-    return backproject_data(scan, tm, d, grid, **opts)
+                     (jnp.asarray(t0, time.t0.dtype), arrays["bin_width"]))
+    return backproject_data(scan, tm, data, grid, **opts)
 
 
 def _fast_bp(cfg, arrays, data, t0, scan_arrays):
-    start, stop = cfg[0], cfg[1]
     from .baselines.fastbp import _apply
 
     _guard_points(scan_arrays)
     fbp = arrays["fbp"]
-    d, t0c = _crop(data, t0, start, stop, fbp.bin_width)
-    t0c = jnp.asarray(t0c, fbp.t0.dtype)
+    t0 = jnp.asarray(t0, fbp.t0.dtype)
     # the planned ladder, read at the bins of this capture's time origin
-    fbp = eqx.tree_at(lambda p: (p.t0, p.bin_centres), fbp,
-                      (t0c, fbp.bin_centres - fbp.t0 + t0c))
-    return _apply(fbp, d.astype(fbp.q_ladder.dtype))
+    fbp = eqx.tree_at(lambda p: (p.t0, p.bin_centres), fbp, (t0, fbp.bin_centres - fbp.t0 + t0))
+    return _apply(fbp, data.astype(fbp.q_ladder.dtype))
 
 
 def _backprojection(kind, cfg, arrays, data, t0, scan_arrays):
@@ -399,14 +395,13 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
     arrays = {"bin_width": jnp.asarray(time.bin_width, dt)}
     if method in ("lct", "fk"):
         cfg = _plan_lattice_method(method, cropped, grid, opts, arrays, info)
-        fn = _compile(method, cfg, start, stop)
     else:
         falloff = bool(opts.get("falloff", False))
         kind, why = _choose_backprojection(cropped, grid, backprojection, falloff,
                                            opts.get("interp", "linear"),
                                            bool(opts.get("cosines", False)), lat)
         info.update(backprojection=kind, backprojection_reason=why)
-        bcfg = _plan_backprojection(kind, cropped, grid, opts, arrays, start, stop, dt)
+        bcfg = _plan_backprojection(kind, cropped, grid, opts, arrays, dt)
         if method == "bp":
             cfg = (kind, bcfg)
         elif method == "fbp":
@@ -416,19 +411,17 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
                 opts["sigma"] = fopts["sigma"]
             cfg = (kind, bcfg, grid, opts["filter"], tuple(sorted(fopts.items())))
         elif method == "gram-wiener":
-            cfg = _plan_wiener(kind, bcfg, cropped, measurement, grid, opts, arrays, info,
-                               lambda_rule)
+            cfg = _plan_wiener(kind, bcfg, cropped, grid, opts, arrays, info, lambda_rule)
         else:
             cfg = _plan_gram_cg(kind, bcfg, cropped, grid, opts, arrays, info)
-        fn = _compile(method, cfg, None, None)
+    fn = _compile(method, cfg, start, stop)
     info.update(pure=True, options=dict(opts), time_plan_s=_time.perf_counter() - t_start)
     return Plan(method, grid, bins, n_bins, opts, info, fn=fn, arrays=arrays)
 
 
 def _compile(method, cfg, start, stop):
+    """The jitted apply: the bins the grid reaches, then the method (``cfg`` static)."""
     impl = _APPLY[method]
-    if start is None:
-        return jax.jit(functools.partial(impl, cfg))
 
     def run(arrays, data, t0, scan_arrays):
         d, t0c = _crop(data, t0, start, stop, arrays["bin_width"])
@@ -437,14 +430,14 @@ def _compile(method, cfg, start, stop):
     return jax.jit(run)
 
 
-def _plan_backprojection(kind, meas, grid, opts, arrays, start, stop, dt):
+def _plan_backprojection(kind, meas, grid, opts, arrays, dt):
     interp = opts.get("interp", "linear")
     if kind == "fast-confocal":
         from .baselines import fast_backprojector
 
         arrays["fbp"] = fast_backprojector(meas.scan, meas.time, grid, falloff=False,
                                            interp=interp, dtype=dt)
-        return (start, stop)
+        return ()
     # the template keeps the scan's structure only: another file's grid_shape hint must not
     # change the compiled program
     scan = meas.scan
@@ -452,10 +445,11 @@ def _plan_backprojection(kind, meas, grid, opts, arrays, start, stop, dt):
                     scan.sensor_normals, None)
     bopts = dict(falloff=bool(opts.get("falloff", False)), interp=interp,
                  cosines=bool(opts.get("cosines", False)), pair_chunk=opts.get("pair_chunk"))
-    return (start, stop, template, meas.time, grid, bopts)
+    return (template, meas.time, grid, bopts)
 
 
-def _plan_wiener(kind, bcfg, meas, uncropped, grid, opts, arrays, info, lambda_rule):
+def _plan_wiener(kind, bcfg, meas, grid, opts, arrays, info, lambda_rule):
+    """``meas``: the capture cropped to the plan's bins."""
     from .deconv import _check_positive, lambda_info
     from .gram import BOUNDARIES
 
@@ -475,7 +469,7 @@ def _plan_wiener(kind, bcfg, meas, uncropped, grid, opts, arrays, info, lambda_r
         from .tuning import choose_wiener_lambda
 
         full = jax.jit(functools.partial(_backprojection, kind, bcfg))
-        b = full(arrays, uncropped.data, uncropped.time.t0, _scan_arrays(meas.scan))
+        b = full(arrays, meas.data, meas.time.t0, _scan_arrays(meas.scan))
         lam = float(choose_wiener_lambda(G, b.astype(G.kernel_hat.real.dtype))[0])
         info["lambda_rule"] = "gcv on the planning capture, fixed"
     elif isinstance(snr, str):

@@ -256,3 +256,14 @@ def test_the_methods_fast_bp_switch_is_the_plans_backprojection(capture):
     with pytest.raises(ValueError, match="contradicts"):
         plan(capture, GRID, "gram-wiener", fast_bp=False, backprojection="fast-confocal",
              **ANALYTIC)
+
+
+def test_lambda_chosen_once_equals_gcv_inside_the_apply_on_the_planning_capture(capture):
+    p_apply = plan(capture, GRID, "gram-wiener", **ANALYTIC)
+    p_fixed = plan(capture, GRID, "gram-wiener", lambda_rule="plan", **ANALYTIC)
+    assert p_fixed.info["lambda_rule"].startswith("gcv on the planning capture")
+    assert p_fixed.info["lambda"] > 0
+    np.testing.assert_allclose(p_fixed(capture), p_apply(capture), rtol=1e-5,
+                               atol=1e-6 * float(jnp.abs(p_apply(capture)).max()))
+    with pytest.raises(ValueError, match="lambda_rule"):
+        plan(capture, GRID, "gram-wiener", lambda_rule="sometimes", **ANALYTIC)

@@ -198,6 +198,25 @@ def wiener_lambda(G: GramOperator, b, snr, timer):
     return 1.0 / _check_positive("snr", snr)
 
 
+def check_wiener_options(boundary, taper) -> float:
+    """``taper`` as a float; raises naming ``boundary`` or ``taper`` when invalid."""
+    if boundary not in BOUNDARIES:
+        raise ValueError(f"boundary: expected one of {BOUNDARIES}, got {boundary!r}")
+    taper = _check_positive("taper", taper)
+    if taper > 1:
+        raise ValueError(f"taper: expected a fraction in (0, 1], got {taper}")
+    return taper
+
+
+def check_cg_options(rtol, solver, warm_start) -> float:
+    """``rtol`` as a float; raises naming ``rtol``, ``solver`` or ``warm_start``."""
+    rtol = _check_positive("rtol", rtol)
+    _check_solver(solver)
+    if warm_start not in (None, "wiener"):
+        raise ValueError(f"warm_start: expected None or 'wiener', got {warm_start!r}")
+    return rtol
+
+
 def lambda_info(G: GramOperator, lam: float) -> dict:
     """What ``info`` reports of a Wiener ``λ``: the one used (``lambda``, after the floor of
     :func:`nlosjax.gram.wiener_floor`), the one asked for, the floor and whether it applied."""
@@ -243,11 +262,7 @@ def _gram_wiener(meas, grid, *, falloff=False, interp="linear", kernel="sampled"
     11.0 to 4.7 mm, and left no S case worse. The GCV ``λ`` is chosen on the zero-padded
     backprojection either way.
     """
-    if boundary not in BOUNDARIES:
-        raise ValueError(f"boundary: expected one of {BOUNDARIES}, got {boundary!r}")
-    taper = _check_positive("taper", taper)
-    if taper > 1:
-        raise ValueError(f"taper: expected a fraction in (0, 1], got {taper}")
+    taper = check_wiener_options(boundary, taper)
     bp, path = gram_backprojection(meas, grid, falloff=falloff, interp=interp,
                                    pair_chunk=pair_chunk, fast=fast_bp, timer=timer)
     k = timer("kernel", gram_kernel, meas, grid, kernel, falloff=falloff, interp=interp,
@@ -267,7 +282,7 @@ def _gram_cg(meas, grid, *, falloff=False, interp="linear", kernel="sampled", rt
              max_steps=50, solver="lsmr", warm_start=None, snr="gcv", fast_bp="auto",
              kernel_options=None, pair_chunk=None, timer=None):
     """One backprojection and the least-squares solve of P2 (``warm_start="wiener"``)."""
-    rtol = _check_positive("rtol", rtol)
+    rtol = check_cg_options(rtol, solver, warm_start)
     bp, path = gram_backprojection(meas, grid, falloff=falloff, interp=interp,
                                    pair_chunk=pair_chunk, fast=fast_bp, timer=timer)
     k = timer("kernel", gram_kernel, meas, grid, kernel, falloff=falloff, interp=interp,
@@ -277,10 +292,7 @@ def _gram_cg(meas, grid, *, falloff=False, interp="linear", kernel="sampled", rt
     x0 = None
     if warm_start == "wiener":
         x0 = timer("warm_start", wiener, G, b, wiener_lambda(G, b, snr, timer))
-    elif warm_start is not None:
-        raise ValueError(f"warm_start: expected None or 'wiener', got {warm_start!r}")
-    rho, info = timer("deconvolution", gram_cg, G, b, rtol, int(max_steps), x0,
-                      _check_solver(solver))
+    rho, info = timer("deconvolution", gram_cg, G, b, rtol, int(max_steps), x0, solver)
     return rho, {"options": dict(falloff=falloff, interp=interp, kernel=k.method, rtol=rtol,
                                  max_steps=int(max_steps), solver=solver,
                                  warm_start=warm_start, fast_bp=fast_bp),

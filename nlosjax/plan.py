@@ -29,7 +29,6 @@ import time as _time
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from .geometry import Scan, VolumeGrid
 from .grids import default_grid, reachable_bins
@@ -98,14 +97,9 @@ def _voxel_bp(cfg, arrays, data, t0, scan_arrays):
 
 
 def _fast_bp(cfg, arrays, data, t0, scan_arrays):
-    from .baselines.fastbp import _apply
-
     _guard_points(scan_arrays)
-    fbp = arrays["fbp"]
-    t0 = jnp.asarray(t0, fbp.t0.dtype)
     # the planned ladder, read at the bins of this capture's time origin
-    fbp = eqx.tree_at(lambda p: (p.t0, p.bin_centres), fbp, (t0, fbp.bin_centres - fbp.t0 + t0))
-    return _apply(fbp, data.astype(fbp.q_ladder.dtype))
+    return arrays["fbp"].with_t0(t0)(data)
 
 
 def _backprojection(kind, cfg, arrays, data, t0, scan_arrays):
@@ -126,34 +120,37 @@ def _apply_fbp(cfg, arrays, data, t0, scan_arrays):
     return apply_filter(filt, vol, grid, **dict(fopts))
 
 
-def _apply_wiener(cfg, arrays, data, t0, scan_arrays):
+def _lambda(rule, G, b, arrays):
+    """The Wiener ``λ``: GCV on this backprojection (``"gcv"``) or the plan's fixed one."""
+    if rule != "gcv":
+        return arrays["lam"]
     from .tuning import choose_wiener_lambda
 
-    kind, bcfg, rule, boundary, taper = cfg
+    # GCV picks λ from a discrete ladder: piecewise constant in the data, zero derivative
+    return jax.lax.stop_gradient(choose_wiener_lambda(G, jax.lax.stop_gradient(b))[0])
+
+
+def _gram_rhs(kind, bcfg, arrays, data, t0, scan_arrays):
+    """``(G, b)``: the Gram operator and the backprojection in its dtype."""
     G = arrays["G"]
     b = _backprojection(kind, bcfg, arrays, data, t0, scan_arrays)
-    b = b.astype(G.kernel_hat.real.dtype)
-    if rule == "gcv":
-        # GCV picks λ from a discrete ladder: piecewise constant in the data, zero derivative
-        lam = jax.lax.stop_gradient(choose_wiener_lambda(G, jax.lax.stop_gradient(b))[0])
-    else:
-        lam = arrays["lam"]
-    return G.wiener(b, lam, boundary=boundary, taper=taper)
+    return G, b.astype(G.kernel_hat.real.dtype)
+
+
+def _apply_wiener(cfg, arrays, data, t0, scan_arrays):
+    kind, bcfg, rule, boundary, taper = cfg
+    G, b = _gram_rhs(kind, bcfg, arrays, data, t0, scan_arrays)
+    return G.wiener(b, _lambda(rule, G, b, arrays), boundary=boundary, taper=taper)
 
 
 def _apply_gram_cg(cfg, arrays, data, t0, scan_arrays):
-    from .deconv import gram_cg
+    from .deconv import gram_cg, wiener
 
     kind, bcfg, rtol, max_steps, solver, warm = cfg
-    G = arrays["G"]
-    b = _backprojection(kind, bcfg, arrays, data, t0, scan_arrays).astype(G.kernel_hat.real.dtype)
+    G, b = _gram_rhs(kind, bcfg, arrays, data, t0, scan_arrays)
     x0 = None
-    if warm is not None:
-        from .tuning import choose_wiener_lambda
-
-        lam = jax.lax.stop_gradient(choose_wiener_lambda(G, jax.lax.stop_gradient(b))[0]) \
-            if warm == "gcv" else arrays["lam"]
-        x0 = jax.lax.stop_gradient(G.wiener(b, lam, boundary="edge", taper=0.5))
+    if warm is not None:  # reconstruct's warm start: the Wiener solve, not differentiated
+        x0 = jax.lax.stop_gradient(wiener(G, b, _lambda(warm, G, b, arrays)))
     # lineax differentiates the solve through its solution (implicit), not its iterations
     return gram_cg(G, b, rtol, max_steps, x0, solver)[0]
 
@@ -405,10 +402,9 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
         if method == "bp":
             cfg = (kind, bcfg)
         elif method == "fbp":
-            fopts = {} if opts.get("sigma") is None else {"sigma": opts["sigma"]}
-            if opts["filter"] == "log" and opts.get("sigma") is None:
-                fopts = {"sigma": 2.0 * float(np.min(np.asarray(grid.voxel_size)))}
-                opts["sigma"] = fopts["sigma"]
+            from .reconstruction import filter_options
+
+            fopts, opts["sigma"] = filter_options(opts["filter"], opts["sigma"], grid)
             cfg = (kind, bcfg, grid, opts["filter"], tuple(sorted(fopts.items())))
         elif method == "gram-wiener":
             cfg = _plan_wiener(kind, bcfg, cropped, grid, opts, arrays, info, lambda_rule)
@@ -450,36 +446,39 @@ def _plan_backprojection(kind, meas, grid, opts, arrays, dt):
 
 def _plan_wiener(kind, bcfg, meas, grid, opts, arrays, info, lambda_rule):
     """``meas``: the capture cropped to the plan's bins."""
-    from .deconv import _check_positive, lambda_info
-    from .gram import BOUNDARIES
+    from .deconv import check_wiener_options, lambda_info
 
-    boundary, taper = opts["boundary"], _check_positive("taper", opts["taper"])
-    if boundary not in BOUNDARIES:
-        raise ValueError(f"boundary: expected one of {BOUNDARIES}, got {boundary!r}")
-    if taper > 1:
-        raise ValueError(f"taper: expected a fraction in (0, 1], got {taper}")
-    G = _plan_kernel(meas, grid, opts, arrays, info)
-    snr = opts["snr"]
+    boundary = opts["boundary"]
+    check_wiener_options(boundary, opts["taper"])
     if lambda_rule not in (None, "apply", "plan"):
         raise ValueError(f"lambda_rule: expected 'apply' or 'plan', got {lambda_rule!r}")
-    if isinstance(snr, str) and snr == "gcv" and lambda_rule != "plan":
+    G = _plan_kernel(meas, grid, opts, arrays, info)
+    gcv = _is_gcv(opts["snr"])
+    if gcv and lambda_rule != "plan":
         info["lambda_rule"] = "gcv on each capture's backprojection, inside the apply"
         return (kind, bcfg, "gcv", boundary, opts["taper"])
-    if isinstance(snr, str) and snr == "gcv":
-        from .tuning import choose_wiener_lambda
-
-        full = jax.jit(functools.partial(_backprojection, kind, bcfg))
-        b = full(arrays, meas.data, meas.time.t0, _scan_arrays(meas.scan))
-        lam = float(choose_wiener_lambda(G, b.astype(G.kernel_hat.real.dtype))[0])
-        info["lambda_rule"] = "gcv on the planning capture, fixed"
-    elif isinstance(snr, str):
-        raise ValueError(f"snr: expected a positive number or 'gcv', got {snr!r}")
-    else:
-        lam = 1.0 / _check_positive("snr", snr)
-        info["lambda_rule"] = "1/snr, fixed"
+    b = None
+    if gcv:
+        full = jax.jit(functools.partial(_gram_rhs, kind, bcfg))
+        b = full(arrays, meas.data, meas.time.t0, _scan_arrays(meas.scan))[1]
+    lam = _fixed_lambda(G, b, opts["snr"], arrays)
+    info["lambda_rule"] = "gcv on the planning capture, fixed" if gcv else "1/snr, fixed"
     info.update(lambda_info(G, lam))
-    arrays["lam"] = jnp.asarray(lam, G.kernel_hat.real.dtype)
     return (kind, bcfg, "fixed", boundary, opts["taper"])
+
+
+def _is_gcv(snr) -> bool:
+    return isinstance(snr, str) and snr == "gcv"
+
+
+def _fixed_lambda(G, b, snr, arrays) -> float:
+    """``λ`` by the methods' own rule (:func:`nlosjax.deconv.wiener_lambda`: ``1/snr``, or GCV
+    on ``b``), stored in ``arrays`` for the apply."""
+    from .deconv import wiener_lambda
+
+    lam = wiener_lambda(G, b, snr, lambda _name, fn, *a: fn(*a))  # untimed
+    arrays["lam"] = jnp.asarray(lam, G.kernel_hat.real.dtype)
+    return lam
 
 
 def _plan_kernel(meas, grid, opts, arrays, info):
@@ -498,23 +497,15 @@ def _plan_kernel(meas, grid, opts, arrays, info):
 
 
 def _plan_gram_cg(kind, bcfg, meas, grid, opts, arrays, info):
-    from .deconv import SOLVERS, _check_positive
+    from .deconv import check_cg_options
 
-    rtol = _check_positive("rtol", opts["rtol"])
-    if opts["solver"] not in SOLVERS:
-        raise ValueError(f"solver: expected one of {SOLVERS}, got {opts['solver']!r}")
-    warm = opts["warm_start"]
-    if warm not in (None, "wiener"):
-        raise ValueError(f"warm_start: expected None or 'wiener', got {warm!r}")
+    rtol = check_cg_options(opts["rtol"], opts["solver"], opts["warm_start"])
     G = _plan_kernel(meas, grid, opts, arrays, info)
-    if warm == "wiener":
-        snr = opts["snr"]
-        if isinstance(snr, str) and snr == "gcv":
-            warm = "gcv"
-        else:
-            arrays["lam"] = jnp.asarray(1.0 / _check_positive("snr", snr),
-                                        G.kernel_hat.real.dtype)
-            warm = "fixed"
+    warm = None
+    if opts["warm_start"] == "wiener":
+        warm = "gcv" if _is_gcv(opts["snr"]) else "fixed"
+        if warm == "fixed":
+            _fixed_lambda(G, None, opts["snr"], arrays)
     info["solver"] = (f"{opts['solver']} on the Gram operator (its exact adjoint), rtol {rtol}, "
                       f"at most {int(opts['max_steps'])} steps; gradients through the solution")
     return (kind, bcfg, rtol, int(opts["max_steps"]), opts["solver"], warm)

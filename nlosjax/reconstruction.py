@@ -138,18 +138,23 @@ def _bp(meas, grid, *, falloff=False, interp="linear", cosines=False, pair_chunk
     return vol, {"options": opts}
 
 
+def filter_options(filter, sigma, grid: VolumeGrid) -> tuple[dict, float | None]:
+    """``(options for apply_filter, sigma used)`` of fbp's ``filter``; the ``log`` filter's
+    scale defaults to two voxels (m). Raises naming ``filter`` when it is unknown."""
+    if filter not in FILTERS:
+        raise ValueError(f"filter: expected one of {sorted(FILTERS)}, got {filter!r}")
+    if filter == "log" and sigma is None:
+        sigma = 2.0 * float(np.min(np.asarray(grid.voxel_size)))
+    return ({} if sigma is None else {"sigma": sigma}), sigma
+
+
 @register_method("fbp")
 def _fbp(meas, grid, *, falloff=False, interp="linear", cosines=False, pair_chunk=None,
          filter="laplacian", sigma=None, timer=None):
     """Filtered backprojection: a named filter (``laplacian``, ``depth``, ``log``) after BP."""
-    if filter not in FILTERS:
-        raise ValueError(f"filter: expected one of {sorted(FILTERS)}, got {filter!r}")
+    fopts, sigma = filter_options(filter, sigma, grid)
     opts = _operator_options(falloff, interp, cosines, pair_chunk)
     vol = timer("backprojection", backproject, meas, grid, **opts)
-    fopts = {} if sigma is None else {"sigma": sigma}
-    if filter == "log" and sigma is None:
-        sigma = 2.0 * float(np.min(np.asarray(grid.voxel_size)))
-        fopts = {"sigma": sigma}
     out = timer("filter", apply_filter, filter, vol, grid, **fopts)
     return out, {"options": {**opts, "filter": filter, "sigma": sigma}}
 
@@ -269,7 +274,8 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
     if bins != (0, measurement.time.n_bins):
         measurement = measurement.crop_time(*bins)
     albedo, info = fn(measurement, grid, timer=timer, **options)
-    info = {"method": method, "method_reason": reason, "grid_derived": derived, "time_bins": bins, **info,
+    info = {"method": method, "method_reason": reason, "grid_derived": derived,
+            "time_bins": bins, **info,
             **({} if memory is None else {"memory": memory}),
             **timer.times, "time_total_s": _time.perf_counter() - t_start}
     return Reconstruction(albedo=albedo, grid=grid, info=info)

@@ -248,6 +248,14 @@ class FastBackprojector(eqx.Module):
                              f"{tuple(data.shape)}")
         return _apply(self, data.astype(self.q_ladder.dtype))
 
+    def with_t0(self, t0) -> FastBackprojector:
+        """This plan reading transients whose time axis starts at ``t0`` (m of path; may be
+        traced: the backprojection is differentiable in it). The ladder stays the planned
+        one, so shifts well under a bin keep its coverage."""
+        t0 = jnp.asarray(t0, self.t0.dtype)
+        return eqx.tree_at(lambda p: (p.t0, p.bin_centres), self,
+                           (t0, self.bin_centres - self.t0 + t0))
+
     @property
     def stats(self) -> dict:
         """Sizes of the computation: ladder step and length, lateral route, memory."""

@@ -18,11 +18,10 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from readme_figures import captures  # benchmarks/ is the script's folder
 
 import nlosjax as nj
 from nlosjax._platform import cpu_count, cpu_model
-
-from readme_figures import captures  # noqa: E402  (benchmarks/ is the script's folder)
 
 
 def _timed(fn, *args, **kw):

@@ -22,8 +22,9 @@ from jaxtyping import Array, Complex, Float
 from . import _validate as V
 from .geometry import Scan, TimeAxis, VolumeGrid
 from .operators import backproject_data, forward
+from .progress import progress
 
-__all__ = ["depth_power", "depth_weight", "kernel_shape_for", "psf", "GramOperator",
+__all__ = ["depth_power", "depth_weight", "kernel_shape_for", "psf", "psf_stack", "GramOperator",
            "fast_len", "BOUNDARIES", "wiener_floor", "wiener_filter", "check_wiener_lambda"]
 
 
@@ -109,50 +110,101 @@ def psf(scan: Scan, time: TimeAxis, grid: VolumeGrid, point, *, falloff: bool = 
     -------
     (kx, ky, kz) array; the point sits at index ``(kx // 2, ky // 2, kz // 2)``.
     """
-    ks = tuple(kernel_shape or kernel_shape_for(grid))
-    if len(ks) != 3 or any(int(k) % 2 == 0 or int(k) < 1 for k in ks):
-        raise ValueError(f"kernel_shape: expected three odd positive sizes, got {ks}")
     point = V.as_float_array(point, "point")
     if point.shape != (3,):
         raise ValueError(f"point: expected a 3-vector (m), got shape {tuple(point.shape)}")
-    xc = _snap(grid, point)
+    return psf_stack(scan, time, grid, point[None], falloff=falloff, interp=interp,
+                     normalize=normalize, power=power, kernel_shape=kernel_shape,
+                     pair_chunk=pair_chunk, dtype=dtype, fast_bp=fast_bp, name="point")[0]
+
+
+def psf_stack(scan: Scan, time: TimeAxis, grid: VolumeGrid, points, *, falloff: bool = False,
+              interp: str = "linear", normalize: bool = True, power: int | None = None,
+              kernel_shape=None, pair_chunk=None, dtype=None, fast_bp: bool | str = False,
+              desc: str | None = None, name: str = "points") -> Float[Array, "n kx ky kz"]:
+    """The Gram columns of :func:`psf` at several points, ``(n, kx, ky, kz)``.
+
+    Every PSF is backprojected onto a kernel grid of the same shape (layers not in front of
+    the wall set to zero afterwards), so one compiled backprojection serves them all, and the
+    fast confocal path prepares one backprojection for the union of the kernel grids
+    (:func:`nlosjax.baselines.fastbp.fast_backproject_windows`) instead of one per PSF.
+
+    Parameters
+    ----------
+    points : (n, 3) array
+        PSF positions (m), each snapped to the grid's voxel lattice.
+    desc : str, optional
+        Progress bar label (no bar without one).
+
+    Other parameters are those of :func:`psf`.
+    """
+    ks = tuple(kernel_shape or kernel_shape_for(grid))
+    if len(ks) != 3 or any(int(k) % 2 == 0 or int(k) < 1 for k in ks):
+        raise ValueError(f"kernel_shape: expected three odd positive sizes, got {ks}")
+    points = V.as_float_array(points, name)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{name}: expected (n, 3) points (m), got shape {tuple(points.shape)}")
     h = np.asarray(grid.voxel_size, np.float64)
     wall = max(float(np.max(np.asarray(p)[:, 2])) for p in
                (scan.sensor_points, scan.laser_points) if p is not None)
-    if xc[2] <= wall:
-        raise ValueError(f"point: z = {xc[2]:.4g} m is not in front of the wall (z > {wall:.4g})")
     dtype = dtype or grid.lo.dtype
-    one = VolumeGrid(xc - h / 2, xc + h / 2, (1, 1, 1))
-    data = forward(scan, time, one, jnp.ones((1, 1, 1), dtype), falloff=True, interp=interp,
-                   pair_chunk=pair_chunk)
     c = np.array(ks) // 2
-    z_of = xc[2] + (np.arange(ks[2]) - c[2]) * h[2]
-    first = int(np.argmax(z_of - h[2] / 2 > wall)) if np.any(z_of - h[2] / 2 > wall) else ks[2]
-    out = jnp.zeros(ks, dtype)
-    if first < ks[2]:
-        lo = xc - (c + 0.5) * h
-        lo[2] = z_of[first] - h[2] / 2
-        hi = xc + (np.array(ks) - c - 0.5) * h
-        sub = VolumeGrid(lo, hi, (ks[0], ks[1], ks[2] - first))
-        vals = None
-        if fast_bp and not falloff:
-            from .baselines import fast_backprojection_applies, fast_confocal_backproject
-            from .measurement import Measurement
+    centres = np.array([_snap(grid, p) for p in np.asarray(points, np.float64)])
+    for xc in centres:
+        if xc[2] <= wall:
+            raise ValueError(f"{name}: z = {xc[2]:.4g} m is not in front of the wall "
+                             f"(z > {wall:.4g})")
+    los = centres - (c + 0.5) * h
+    # a layer counts as in front of the wall when its lower face is (the kernel voxels that
+    # straddle the wall are zero, as the volume's never are)
+    z_of = centres[:, 2:] + (np.arange(ks[2]) - c[2]) * h[2]
+    valid = z_of - h[2] / 2 > wall
+    datas = [forward(scan, time, VolumeGrid(xc - h / 2, xc + h / 2, (1, 1, 1)),
+                     jnp.ones((1, 1, 1), dtype), falloff=True, interp=interp,
+                     pair_chunk=pair_chunk) for xc in centres]
+    bar = None if desc is None else (lambda it: progress(it, desc=desc))
+    # every kernel grid is a window of one lattice, so their first layer in front of the wall
+    # is one depth
+    first_z = float(z_of[valid].min()) if valid.any() else None
+    vals = None
+    if fast_bp and not falloff:
+        from .baselines import fastbp
 
-            if fast_backprojection_applies(scan, sub):
-                vals = fast_confocal_backproject(Measurement(scan, time, data), sub,
-                                                 falloff=False, interp=interp, cache=False,
-                                                 oversample=2.0)
-            elif fast_bp is True:
-                raise ValueError("fast_bp: the fast confocal backprojection does not apply to "
-                                 "this scan (confocal grid scan on a planar wall needed)")
-        if vals is None:
-            vals = backproject_data(scan, time, data, sub, falloff=falloff, interp=interp,
-                                    pair_chunk=pair_chunk)
-        out = out.at[:, :, first:].set(vals.astype(dtype))
+        applies = first_z is not None and fastbp.fast_backprojection_applies(
+            scan, VolumeGrid([0.0, 0.0, first_z - h[2] / 2], [h[0], h[1], first_z + h[2] / 2],
+                             (1, 1, 1)))
+        if applies:
+            vals = fastbp.fast_backproject_windows(scan, time, los, ks, h, datas, z_min=first_z,
+                                                   interp=interp, dtype=dtype, progress=bar)
+        elif fast_bp is True:
+            raise ValueError("fast_bp: the fast confocal backprojection does not apply to "
+                             "this scan (confocal grid scan on a planar wall needed)")
+    if vals is None:
+        it = range(len(centres)) if bar is None else bar(range(len(centres)))
+        vals = jnp.stack([_voxel_window(scan, time, datas[j], los[j], ks, h, valid[j],
+                                        falloff=falloff, interp=interp, pair_chunk=pair_chunk,
+                                        dtype=dtype) for j in it])
+    out = jnp.where(jnp.asarray(valid)[:, None, None, :], vals.astype(dtype), 0.0)
     if normalize:
-        out = out * xc[2] ** (depth_power(scan, falloff) if power is None else power)
+        q = depth_power(scan, falloff) if power is None else power
+        out = out * jnp.asarray(centres[:, 2] ** q, dtype)[:, None, None, None]
     return out
+
+
+def _voxel_window(scan, time, data, lo, ks, h, valid, *, falloff, interp, pair_chunk, dtype):
+    """One PSF by the voxel-driven backprojection onto its kernel window, computed from the
+    window's first layer in front of the wall over ``ks[2]`` layers (one shape for every PSF:
+    one compiled program) and rolled back into place (the layers wrapped in are the invalid
+    ones, zeroed by the caller)."""
+    if not valid.any():
+        return jnp.zeros(ks, dtype)
+    first = int(np.argmax(valid))
+    z = lo[2] + first * h[2]
+    sub = VolumeGrid([lo[0], lo[1], z], [lo[0] + ks[0] * h[0], lo[1] + ks[1] * h[1],
+                                         z + ks[2] * h[2]], ks)
+    vals = backproject_data(scan, time, data, sub, falloff=falloff, interp=interp,
+                            pair_chunk=pair_chunk)
+    return jnp.roll(vals.astype(dtype), jnp.asarray(first), axis=2)
 
 
 BOUNDARIES = ("zero", "edge", "reflect")

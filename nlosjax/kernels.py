@@ -25,7 +25,7 @@ import numpy as np
 from . import _atomic
 from .analytic import analytic_kernel
 from .geometry import Scan, TimeAxis, VolumeGrid
-from .gram import GramOperator, depth_power, depth_weight, kernel_shape_for, psf
+from .gram import GramOperator, depth_power, depth_weight, kernel_shape_for, psf, psf_stack
 from .operators import backproject_data, forward
 from .progress import progress
 
@@ -197,9 +197,9 @@ def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: boo
     if hit is not None:
         return hit
     pts = _sample_points(grid, n_samples, fractions)
-    stack = jnp.stack([psf(scan, time, grid, p, falloff=falloff, interp=interp, power=q,
-                           kernel_shape=ks, pair_chunk=pair_chunk, fast_bp=fast_bp)
-                       for p in progress(pts, desc="kernel PSFs")])
+    stack = psf_stack(scan, time, grid, pts, falloff=falloff, interp=interp, power=q,
+                      kernel_shape=ks, pair_chunk=pair_chunk, fast_bp=fast_bp,
+                      desc="kernel PSFs")
     kernel, coef, energy = rank1(stack)
     info = {"energy_fraction": float(energy), "n_psfs": int(len(pts)),
             "coefficients": [float(c) for c in np.asarray(coef)],
@@ -351,8 +351,9 @@ def spatial_invariance(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff:
     all_psfs = []
     c = n_lateral // 2
     for di, z in enumerate(progress(depths, desc="PSF depths")):
-        ps = [[psf(scan, time, grid, (x, y, z), falloff=falloff, interp=interp, kernel_shape=ks,
-                   pair_chunk=pair_chunk) for y in ys] for x in xs]
+        flat = psf_stack(scan, time, grid, [(x, y, z) for x in xs for y in ys], falloff=falloff,
+                         interp=interp, kernel_shape=ks, pair_chunk=pair_chunk)
+        ps = [[flat[i * n_lateral + j] for j in range(n_lateral)] for i in range(n_lateral)]
         ref = ps[c][c].ravel()
         for i in range(n_lateral):
             for j in range(n_lateral):

@@ -286,7 +286,7 @@ class _Model:
         self._axes = self._lattice = None
 
     # -- the fast confocal backprojection's sizes, the scan analysed once ----------------------
-    def fast_sizes(self, time, grid, interp, oversample=None):
+    def fast_sizes(self, time, grid, interp, oversample=None, lateral="auto"):
         from .baselines import _lattice as BL
         from .baselines import fastbp as FB
 
@@ -297,8 +297,8 @@ class _Model:
                 self._axes = False
         if self._axes is False:
             return None
-        if self._lattice is None and max(len(self._axes[0]), len(self._axes[1]),
-                                         *grid.shape[:2]) > FB.MATMUL_MAX:
+        if lateral == "auto" and self._lattice is None and max(
+                len(self._axes[0]), len(self._axes[1]), *grid.shape[:2]) > FB.MATMUL_MAX:
             try:
                 self._lattice = BL.confocal_lattice(self.scan, "scan")
             except ValueError as exc:
@@ -307,7 +307,7 @@ class _Model:
             return FB.fast_backprojection_sizes(
                 self.scan, time, grid, interp=interp,
                 oversample=FB.DEFAULT_OVERSAMPLE if oversample is None else oversample,
-                scan_axes=self._axes, lattice=self._lattice)
+                lateral=lateral, scan_axes=self._axes, lattice=self._lattice)
         except ValueError:
             return None
 
@@ -344,15 +344,21 @@ class _Model:
                         "volume")]
         psf_bp = _voxel_bp(p, K, int(opt.get("pair_chunk") or 1), "PSF")
         if kopt.get("fast_bp", "auto") is not False and not opt.get("falloff", False):
+            # one fast backprojection for the union of the PSF windows (gram.psf_stack): the
+            # kernel grid widened by the sample points' spread, dense lateral products
             g = p.grid
+            f = np.asarray(kopt.get("fractions") if kopt.get("fractions") is not None
+                           else (np.arange(n) + 0.5) / n, np.float64)
+            spread = np.round((f.max() - f.min()) * np.asarray(g.shape)).astype(int)
+            shape = tuple(int(k) for k in np.asarray(ks) + spread)
             h = np.asarray(g.voxel_size, np.float64)
             lo = (np.asarray(g.lo, np.float64) + np.asarray(g.hi, np.float64)) / 2 \
-                - np.asarray(ks) * h / 2
-            lo[2] = float(np.asarray(g.lo)[2])  # the PSF grids stay in front of the wall
-            sub = VolumeGrid(lo, lo + np.asarray(ks) * h, ks)
-            sizes = self.fast_sizes(p.time, sub, opt.get("interp", "linear"), 2.0)
+                - np.asarray(shape) * h / 2
+            lo[2] = float(np.asarray(g.lo)[2])  # the windows' union stays in front of the wall
+            union = VolumeGrid(lo, lo + np.asarray(shape) * h, shape)
+            sizes = self.fast_sizes(p.time, union, opt.get("interp", "linear"), 2.0, "matmul")
             if sizes is not None:
-                psf_bp = _fast_bp(p, sizes, ks)
+                psf_bp = _fast_bp(p, sizes, shape)
         return stack + psf_bp
 
     def _gram(self, p, opt):

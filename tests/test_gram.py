@@ -64,6 +64,32 @@ def _explicit_gram(scan, time, grid, falloff):
     return np.stack(cols, axis=1)
 
 
+def test_psf_stack_is_the_psfs_one_by_one_with_one_compiled_backprojection():
+    """The kernel's PSFs as a stack: every PSF on a window of one shape (one compiled program);
+    the fast path prepares one backprojection for the windows' union."""
+    from nlosjax.baselines import fastbp
+
+    grid = nj.VolumeGrid([-0.1, -0.1, 0.02], [0.1, 0.1, 0.22], (4, 4, 5))
+    pts = np.array([[0.0, 0.0, 0.06], [0.05, -0.05, 0.14], [-0.05, 0.0, 0.18]])
+    ks = (7, 7, 9)
+    stack = np.asarray(gram.psf_stack(SCAN, TIME, grid, pts, kernel_shape=ks))
+    for j, p in enumerate(pts):
+        one = np.asarray(gram.psf(SCAN, TIME, grid, p, kernel_shape=ks))
+        np.testing.assert_allclose(stack[j], one, rtol=0, atol=0)  # the same arithmetic
+    assert np.all(stack[0, :, :, :3] == 0) and stack[0, :, :, 4].max() > 0  # behind the wall
+    before = fastbp._apply_window._cache_size()
+    fast = np.asarray(gram.psf_stack(SCAN, TIME, grid, pts, kernel_shape=ks, fast_bp=True))
+    assert fastbp._apply_window._cache_size() - before <= 1  # one program for the 3 windows
+    assert np.all(fast[0, :, :, :3] == 0)
+    # the union's ladder keeps the fast path's error (2x oversampled): ~1 %, and next to the
+    # wall (the first PSF sits 1.5 voxels from it) 5 % already with a window of its own
+    for j, bound in enumerate((0.1, 1e-2, 1e-2)):
+        err = np.linalg.norm(fast[j] - stack[j]) / np.linalg.norm(stack[j])
+        assert err < bound, (j, err)
+    with pytest.raises(ValueError, match="points"):
+        gram.psf_stack(SCAN, TIME, grid, pts[:, :2])
+
+
 @pytest.mark.parametrize("falloff", [False, True])
 def test_psf_is_the_exact_gram_column_and_normalised(falloff):
     grid = nj.VolumeGrid([-0.1, -0.1, 0.4], [0.1, 0.1, 0.6], (3, 3, 3))

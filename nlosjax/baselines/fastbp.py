@@ -70,6 +70,8 @@ are cached, :func:`clear_plan_cache`). Memory: the chirp matrices, ``3·F·n·m`
 from __future__ import annotations
 
 import collections
+import dataclasses
+import functools
 import math
 
 import equinox as eqx
@@ -85,7 +87,7 @@ from ._lattice import confocal_lattice, grid_axes_np
 
 __all__ = ["fast_confocal_backproject", "fast_backprojection_applies", "FastBackprojector",
            "fast_backprojector", "fast_backprojection_sizes", "clear_plan_cache", "tensor_axes",
-           "tensor_lattice",
+           "tensor_lattice", "fast_backproject_windows",
            "DEFAULT_OVERSAMPLE"]
 
 DEFAULT_OVERSAMPLE = 1.0
@@ -578,6 +580,81 @@ def _build(xs, ys, z_w, t0, w, n_t, grid, falloff, interp, cosines, oversample, 
         n_bins=n_t, interp=interp, lateral=lateral, scan_shape=(len(xs), len(ys)),
         vox_shape=grid.shape,
         steps=steps, info=info)
+
+
+def fast_backproject_windows(scan: Scan, time: TimeAxis, los, shape, voxel_size, datas, *,
+                             z_min: float, interp: str = "linear", oversample: float = 2.0,
+                             dtype=None, progress=None):
+    """The fast backprojection of one transient set per window of one voxel lattice.
+
+    Built for the PSFs of a kernel (:func:`nlosjax.gram.psf_stack`): one plan is prepared for
+    the windows' union, and each window reads its rows of the union's lateral and depth
+    operators (one host build and one compiled program instead of a build and a compilation
+    per PSF: on a 64×64 scan into a 64³ grid those were 3/4 of a 48 s calibration).
+
+    Parameters
+    ----------
+    scan, time
+        Confocal lattice scan on a planar wall and its time axis.
+    los : (n, 3) array
+        Lower corners of the windows (m), whole voxels apart; a window may reach behind
+        the wall (those layers are zero).
+    shape : (3,) ints
+        The windows' shape in voxels.
+    voxel_size : (3,) array
+        Voxel size (m).
+    datas : sequence of (n_pairs, n_bins) arrays
+        The transients to backproject onto each window.
+    z_min : float
+        Layers with centres below ``z_min`` (m; in front of the wall) are zero.
+    interp : {"linear", "nearest"}
+    oversample : float
+        Ladder nodes per time bin (see :func:`fast_backprojector`).
+    progress : callable, optional
+        Wraps the iteration over the windows (a progress bar).
+
+    Returns
+    -------
+    (n, n_x, n_y, n_z) array
+    """
+    los = np.atleast_2d(np.asarray(los, np.float64))
+    shape = tuple(int(n) for n in shape)
+    h = np.asarray(voxel_size, np.float64)
+    if los.ndim != 2 or los.shape[1] != 3 or len(los) != len(datas) or not len(los):
+        raise ValueError(f"los: expected (n, 3) window corners, one per data, got shape "
+                         f"{los.shape} for {len(datas)} data")
+    off = (los - los.min(axis=0)) / h
+    if not np.allclose(off, np.round(off), atol=1e-6):
+        raise ValueError("los: expected windows of one voxel lattice (whole voxels apart)")
+    off = np.round(off).astype(int)
+    # the union starts at the lattice's first layer at or past z_min
+    z0 = los.min(axis=0)[2] + h[2] / 2
+    skip = max(0, int(np.ceil((z_min - z0) / h[2] - 1e-9)))
+    n_union = off.max(axis=0) + np.asarray(shape)
+    n_union[2] -= skip
+    lo_u = los.min(axis=0) + np.array([0.0, 0.0, skip * h[2]])
+    union = VolumeGrid(lo_u, lo_u + n_union * h, tuple(int(n) for n in n_union))
+    plan = fast_backprojector(scan, time, union, falloff=False, interp=interp, cosines=False,
+                              oversample=oversample, lateral="matmul", dtype=dtype, cache=False)
+    kz = shape[2]
+    # zero depth rows before the union's first layer: the layers of a window behind z_min read
+    # them, and every dynamic slice of one size stays in range
+    depth = tuple(jnp.concatenate([jnp.zeros((kz, a.shape[1]), a.dtype), a]) for a in plan.depth)
+    offsets = jnp.asarray(np.stack([off[:, 0], off[:, 1], off[:, 2] - skip + kz], axis=1),
+                          jnp.int32)
+    it = range(len(los)) if progress is None else progress(range(len(los)))
+    return jnp.stack([_apply_window(plan, depth, jnp.asarray(datas[j], plan.q_ladder.dtype),
+                                    offsets[j], shape) for j in it])
+
+
+@functools.partial(jax.jit, static_argnames=("shape",))
+def _apply_window(plan: FastBackprojector, depth, data, offset, shape):
+    kx, ky, kz = shape
+    lat_x = tuple(jax.lax.dynamic_slice_in_dim(a, offset[0], kx, axis=1) for a in plan.lat_x)
+    lat_y = tuple(jax.lax.dynamic_slice_in_dim(a, offset[1], ky, axis=2) for a in plan.lat_y)
+    dep = tuple(jax.lax.dynamic_slice_in_dim(a, offset[2], kz, axis=0) for a in depth)
+    window = dataclasses.replace(plan, lat_x=lat_x, lat_y=lat_y, depth=dep, vox_shape=shape)
+    return _apply(window, data)
 
 
 def fast_confocal_backproject(measurement: Measurement, grid: VolumeGrid, *,

@@ -1,13 +1,26 @@
 """Test-wide settings: float32 (JAX's default, as users run it) unless a test is marked
-``@pytest.mark.float64``; strict promotion checks; paths to ../shared/data."""
+``@pytest.mark.float64``; strict promotion checks; paths to ../shared/data; XLA flags that
+halve the suite's compile time."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
-import jax
-import pytest
+# Compile-time flags for the suite, set before JAX starts its backend. The suite compiles
+# ~3,000 small XLA programs (eager ops on new shapes included) and on CPU their compilation,
+# not their run, is most of its time: without the fusion emitters and at LLVM -O0 an eager
+# op compiles in ~0.03 s instead of ~0.06 s, and the default suite took 5 min 24 s instead of
+# 9 min 20 s on 2 cores. The arithmetic is IEEE either way (XLA's CPU fast-math stays off);
+# large kernels run slower at -O0, which the tests' small problems barely feel.
+# NLOSJAX_TEST_XLA_DEFAULTS=1 runs the suite with XLA's own flags.
+FAST_COMPILE_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
+if not os.environ.get("NLOSJAX_TEST_XLA_DEFAULTS") and \
+        FAST_COMPILE_FLAGS not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE_FLAGS}".strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", False)
 jax.config.update("jax_numpy_rank_promotion", "raise")

@@ -360,9 +360,10 @@ def test_fitted_kernel_with_per_depth_gain_fits_better():
 def test_spatial_invariance_numbers():
     out = kernels.spatial_invariance(SCAN, TIME, GRID, n_lateral=3, depths=[0.45, 0.55])
     assert out["correlation"].shape == (2, 3, 3)
-    np.testing.assert_allclose(out["correlation"][:, 1, 1], 1.0)
-    assert np.all(out["correlation"] > 0.5) and np.all(out["correlation"] <= 1 + 1e-12)
-    assert 0.5 < out["rank1_energy_all"] <= 1 + 1e-12
+    # a PSF against itself: 1 to the roundings of its two norms and a dot product (float32)
+    np.testing.assert_allclose(out["correlation"][:, 1, 1], 1.0, rtol=4 * EPS32)
+    assert np.all(out["correlation"] > 0.5) and np.all(out["correlation"] <= 1 + 4 * EPS32)
+    assert 0.5 < out["rank1_energy_all"] <= 1 + 4 * EPS32
 
 
 @pytest.mark.parametrize("method", ["gram-wiener", "gram-cg"])

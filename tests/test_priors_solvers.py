@@ -141,7 +141,9 @@ def test_solvers_against_closed_form_quadratic(solver):
     b = G(jnp.asarray(x_true))
     prob = LeastSquares(G, b, None)
     sol = solve(solver, prob)
-    np.testing.assert_allclose(sol.value, x_true, rtol=1e-6, atol=1e-7)
+    # float32: the solution is good to a few cond(G)·eps32 of max|x| (cond = 1.4/0.6 ≈ 2.3;
+    # measured 2.4 eps32 where XLA's code generation rounds differently)
+    np.testing.assert_allclose(sol.value, x_true, rtol=0, atol=8 * 2.3 * EPS32 * x_true.max())
 
 
 @pytest.mark.slow  # 12 s: two TV solves to 1e-4 (each solver's closed-form tests stay default)

@@ -31,7 +31,9 @@ class Script:
 
     def __init__(self, name: str, *args, devices: int = 8, timeout: float = 300):
         env = dict(os.environ)
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+        # the devices, after the suite's own flags (tests/conftest.py: faster compilation)
+        env["XLA_FLAGS"] = (f"{env.get('XLA_FLAGS', '')} "
+                            f"--xla_force_host_platform_device_count={devices}").strip()
         env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
         env["JAX_PLATFORMS"] = "cpu"
         # JAX's default float32, as users run it (check_baselines.py's "grid" part turns

@@ -32,7 +32,7 @@ from .progress import progress
 __all__ = ["Kernel", "sampled_kernel", "fitted_kernel", "analytic_kernel", "spatial_invariance",
            "cache_dir"]
 
-_CACHE_VERSION = 1
+_CACHE_VERSION = 2  # 2: keys relative to the grid (translations reuse a kernel)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,15 +82,36 @@ def cache_dir() -> Path:
 
 
 def _geometry_key(scan: Scan, time: TimeAxis, grid: VolumeGrid, **options) -> str:
+    """The cache key of a kernel: the geometry *relative to the grid*, so that the same setup
+    under another world origin (scan and grid translated together) reuses the kernel.
+
+    What a PSF depends on: the scan points and normals relative to the grid's corner, the
+    voxel size and shape, the bin width, the time window (``t0`` and the bin count, the paths
+    themselves: translation-invariant) and the options. Lengths are rounded to 1 µm first
+    (translating float coordinates rounds differently; 1 µm is under 10⁻³ of any bin or voxel
+    of an NLOS setup). A capture cropped to the bins the grid reaches (``reconstruct`` and
+    ``nlosjax.plan`` crop before calibrating) has the same window as the uncropped one.
+    """
     h = hashlib.sha256()
     # the computation dtype (the grid's) is part of the key: a float32 kernel must not be
     # served to a float64 run, nor a float64 one to a float32 run
     h.update(f"v{_CACHE_VERSION}|{scan.kind}|{time.n_bins}|{grid.shape}|"
              f"{jnp.dtype(grid.lo.dtype).name}".encode())
-    for arr in (scan.laser_points, scan.sensor_points, scan.laser_normals, scan.sensor_normals,
-                time.t0, time.bin_width, grid.lo, grid.hi):
-        if arr is not None:
-            h.update(np.ascontiguousarray(np.asarray(arr, np.float64)).tobytes())
+    lo = np.asarray(grid.lo, np.float64)
+
+    def um(x):  # lengths in whole micrometres
+        return np.ascontiguousarray(np.round(np.asarray(x, np.float64) * 1e6).astype(np.int64))
+
+    for pts in (scan.laser_points, scan.sensor_points):
+        if pts is not None:
+            h.update(um(np.asarray(pts, np.float64) - lo).tobytes())
+    for nrm in (scan.laser_normals, scan.sensor_normals):
+        if nrm is not None:  # unit vectors: to 1e-9
+            h.update(np.round(np.asarray(nrm, np.float64) * 1e9).astype(np.int64).tobytes())
+    for arr in (time.t0, np.asarray(grid.hi, np.float64) - lo):
+        h.update(um(arr).tobytes())
+    # the bin width to 1 pm: its error adds up over the bins (10⁴ bins: 10 nm)
+    h.update(np.round(np.float64(time.bin_width) * 1e12).astype(np.int64).tobytes())
     h.update(json.dumps(options, sort_keys=True, default=str).encode())
     return h.hexdigest()[:32]
 

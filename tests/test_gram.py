@@ -175,6 +175,16 @@ def test_kernel_cache_roundtrip(tmp_path):
     # another geometry gets another entry
     kernels.sampled_kernel(SCAN, nj.TimeAxis(0.0, 0.01, 150), GRID, cache=tmp_path)
     assert len(list(tmp_path.glob("*.npz"))) == 2
+    # the same setup under another world origin (scan and grid translated together) reuses it
+    shift = np.array([0.3, -0.2, 0.0])
+    moved = nj.Scan.confocal(np.asarray(SCAN.sensor_points) + shift, grid_shape=(16, 16))
+    k_moved = kernels.sampled_kernel(moved, TIME, nj.VolumeGrid(np.asarray(GRID.lo) + shift,
+                                                                np.asarray(GRID.hi) + shift,
+                                                                GRID.shape), cache=tmp_path)
+    assert k_moved.info["cached"] and len(list(tmp_path.glob("*.npz"))) == 2
+    # the scan moved against the grid is another geometry
+    kernels.sampled_kernel(moved, TIME, GRID, cache=tmp_path)
+    assert len(list(tmp_path.glob("*.npz"))) == 3
     # a corrupt entry is recomputed, not trusted
     for p in tmp_path.glob("*.npz"):
         p.write_bytes(b"garbage")

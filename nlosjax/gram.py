@@ -121,7 +121,8 @@ def psf(scan: Scan, time: TimeAxis, grid: VolumeGrid, point, *, falloff: bool = 
 def psf_stack(scan: Scan, time: TimeAxis, grid: VolumeGrid, points, *, falloff: bool = False,
               interp: str = "linear", normalize: bool = True, power: int | None = None,
               kernel_shape=None, pair_chunk=None, dtype=None, fast_bp: bool | str = False,
-              desc: str | None = None, name: str = "points") -> Float[Array, "n kx ky kz"]:
+              oversample: float = 2.0, desc: str | None = None, name: str = "points"
+              ) -> Float[Array, "n kx ky kz"]:
     """The Gram columns of :func:`psf` at several points, ``(n, kx, ky, kz)``.
 
     Every PSF is backprojected onto a kernel grid of the same shape (layers not in front of
@@ -133,6 +134,9 @@ def psf_stack(scan: Scan, time: TimeAxis, grid: VolumeGrid, points, *, falloff: 
     ----------
     points : (n, 3) array
         PSF positions (m), each snapped to the grid's voxel lattice.
+    oversample : float
+        The fast path's ladder nodes per time bin (:func:`nlosjax.baselines.fastbp.
+        fast_backprojector`): 2 (default) ~0.4–1 % error on a PSF, 1 twice as fast at ~1–3 %.
     desc : str, optional
         Progress bar label (no bar without one).
 
@@ -175,7 +179,8 @@ def psf_stack(scan: Scan, time: TimeAxis, grid: VolumeGrid, points, *, falloff: 
                              (1, 1, 1)))
         if applies:
             vals = fastbp.fast_backproject_windows(scan, time, los, ks, h, datas, z_min=first_z,
-                                                   interp=interp, dtype=dtype, progress=bar)
+                                                   interp=interp, oversample=oversample,
+                                                   dtype=dtype, progress=bar)
         elif fast_bp is True:
             raise ValueError("fast_bp: the fast confocal backprojection does not apply to "
                              "this scan (confocal grid scan on a planar wall needed)")

@@ -182,7 +182,8 @@ def rank1(stack):
 def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: bool = False,
                    interp: str = "linear", n_samples: int = 3, fractions=None,
                    kernel_shape=None, power: int | None = None, cache=None,
-                   pair_chunk=None, fast_bp: bool | str = "auto") -> Kernel:
+                   pair_chunk=None, fast_bp: bool | str = "auto",
+                   oversample: float = 1.0) -> Kernel:
     """Kernel from PSFs at ``n_samples³`` points of the grid, aligned, rank-1 (SVD).
 
     Parameters
@@ -194,6 +195,11 @@ def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: boo
     fast_bp : bool or "auto"
         PSFs by the fast confocal backprojection where it applies (see :func:`psf`); it cut the
         calibration for the paper's bunny on a 64×64×32 grid from 165 s to 20–40 s here.
+    oversample : float
+        The fast PSFs' ladder nodes per time bin (:func:`nlosjax.gram.psf_stack`). 1 (default,
+        the backprojection's own): the kernel within 0.8 % of the exact PSFs' on a 32×32 scan
+        into 32³ (2: 0.3 %, at twice the cost), far below the convolution's own error there
+        (1 − energy = 18 %).
     n_samples, fractions
         Sample points at the given fractions of the box along each axis (default the centres
         of ``n_samples`` equal cells).
@@ -211,7 +217,7 @@ def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: boo
     q = depth_power(scan, falloff) if power is None else int(power)
     opts = dict(kind="sampled", falloff=bool(falloff), interp=interp, n=int(n_samples),
                 fractions=None if fractions is None else list(map(float, fractions)), ks=ks,
-                power=q, fast_bp=str(fast_bp))
+                power=q, fast_bp=str(fast_bp), oversample=float(oversample))
     folder = _resolve_cache(cache)
     key = _geometry_key(scan, time, grid, **opts)
     hit = _load_cached(folder, key)
@@ -220,7 +226,7 @@ def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: boo
     pts = _sample_points(grid, n_samples, fractions)
     stack = psf_stack(scan, time, grid, pts, falloff=falloff, interp=interp, power=q,
                       kernel_shape=ks, pair_chunk=pair_chunk, fast_bp=fast_bp,
-                      desc="kernel PSFs")
+                      oversample=oversample, desc="kernel PSFs")
     kernel, coef, energy = rank1(stack)
     info = {"energy_fraction": float(energy), "n_psfs": int(len(pts)),
             "coefficients": [float(c) for c in np.asarray(coef)],

@@ -356,7 +356,8 @@ class _Model:
                 - np.asarray(shape) * h / 2
             lo[2] = float(np.asarray(g.lo)[2])  # the windows' union stays in front of the wall
             union = VolumeGrid(lo, lo + np.asarray(shape) * h, shape)
-            sizes = self.fast_sizes(p.time, union, opt.get("interp", "linear"), 2.0, "matmul")
+            sizes = self.fast_sizes(p.time, union, opt.get("interp", "linear"),
+                                    float(kopt.get("oversample", 1.0)), "matmul")
             if sizes is not None:
                 psf_bp = _fast_bp(p, sizes, shape)
         return stack + psf_bp

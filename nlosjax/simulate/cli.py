@@ -54,11 +54,13 @@ def _demo(args) -> int:
 def register(subparsers) -> None:
     """Add the ``demo`` sub-command to the ``nlosjax`` command line."""
     p = subparsers.add_parser(
-        "demo", help="simulate a scene, reconstruct it with every method, print a score table",
+        "demo", help="simulate a scene, reconstruct it with each method, print a score table",
         description="Render the built-in scene (the paper's S, a sphere and a square behind a "
-                    "0.6 m wall) with SPAD noise, reconstruct it with every registered method, "
-                    "and write the table of wall time and MIP depth errors (mean / median / "
-                    "RMSE) plus MIP images to --out. Runs with no arguments.")
+                    "0.6 m wall) with SPAD noise, reconstruct it with the methods at about the "
+                    "cost of a backprojection (bp, fbp, gram-wiener, gram-cg, lct, fk; "
+                    "--methods all: every registered method), and write the table of wall "
+                    "time and MIP depth errors (mean / median / RMSE) plus MIP images to "
+                    "--out. Runs with no arguments.")
     p.add_argument("--out", default="nlosjax-demo", help="output folder (default: %(default)s)")
     p.add_argument("--scan", type=int, help="confocal scan points per side (default 32)")
     p.add_argument("--grid", type=int, help="voxels per side of the grid (default 32)")
@@ -67,8 +69,8 @@ def register(subparsers) -> None:
                    help="expected signal photons in the whole scan (default 2e6)")
     p.add_argument("--no-noise", action="store_true", help="reconstruct the clean transient")
     p.add_argument("--seed", type=int, help="seed of the sampling and the noise (default 0)")
-    p.add_argument("--methods", help="comma-separated subset of the methods (default: every "
-                   "registered method)")
+    p.add_argument("--methods", help="comma-separated methods, or 'all' (default: "
+                   "bp,fbp,gram-wiener,gram-cg,lct,fk)")
     p.add_argument("--no-warm", action="store_true",
                    help="skip the second, compiled run that gives the 'warm s' column")
     p.add_argument("--no-plots", action="store_true", help="write no PNG images")

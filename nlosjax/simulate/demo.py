@@ -105,12 +105,20 @@ DEMO_OPTIONS = {
 }
 
 
+# what the demo runs by default: the methods at about the cost of a backprojection (the
+# paper's P1/P2 solves by a Wiener or LSMR deconvolution, and the baselines), ~25 s in all on
+# 2 cores; methods="all" adds the iterative ones (priors, full least squares: ~100 s)
+DEFAULT_METHODS = ("bp", "fbp", "gram-wiener", "gram-cg", "lct", "fk")
+
+
 def _methods(names=None):
     from .. import reconstruction
 
     reconstruction._load_methods()
     available = list(reconstruction.METHODS)
     if names is None:
+        return [m for m in DEFAULT_METHODS if m in available]
+    if names == "all" or list(names) == ["all"]:
         return available
     unknown = [m for m in names if m not in available]
     if unknown:
@@ -199,15 +207,16 @@ def _figures(out: Path, results, gt_occ, grid, gt_depth, mask):
 def run_demo(out="nlosjax-demo", cfg: DemoConfig = DemoConfig(), methods=None, *,
              warm: bool = True, warm_max_s: float = 10.0, plots: bool = True,
              verbose: bool = True) -> dict:
-    """Simulate, reconstruct with every method, score, write the table and the images.
+    """Simulate, reconstruct with each method, score, write the table and the images.
 
     Parameters
     ----------
     out : path
         Output folder (created).
     cfg : DemoConfig
-    methods : list of str, optional
-        Subset of ``METHODS`` (every registered method by default).
+    methods : list of str or "all", optional
+        Subset of ``METHODS``; default :data:`DEFAULT_METHODS` (those at about the cost of one
+        backprojection); ``"all"``: every registered method.
     warm : bool
         Time a second, compiled run of every method as well ...
     warm_max_s : float
@@ -297,6 +306,10 @@ def run_demo(out="nlosjax-demo", cfg: DemoConfig = DemoConfig(), methods=None, *
     write_text_atomic(out / "metrics.json", json.dumps(
         {"setup": setup, "rows": rows, "total_s": total}, indent=2, default=float))
     say(table)
+    rest = [m for m in _methods("all") if m not in names]
+    if methods is None and rest:
+        say(f"not run by default (iterative, minutes in all): {', '.join(rest)}; "
+            "nlosjax demo --methods all runs them too")
     say(f"wrote {out}/table.txt, metrics.json"
         + (", summary.png, mip_*.png and depth_*.png" if plots else "")
         + f" ({total:.1f} s in all)")

@@ -17,7 +17,7 @@ SMALL = dataclasses.replace(demo.DemoConfig(), scan_points=12, grid_shape=(16, 1
 
 @pytest.mark.slow  # every method end to end, 40-55 s on 2 cores (the cheap demo tests stay)
 def test_demo_runs_every_method_and_writes_outputs(tmp_path):
-    out = demo.run_demo(tmp_path / "d", SMALL, verbose=False)
+    out = demo.run_demo(tmp_path / "d", SMALL, "all", verbose=False)
     reconstruction._load_methods()
     names = [r["method"] for r in out["rows"]]
     assert names == list(reconstruction.METHODS) and {"bp", "fbp"} <= set(names)
@@ -61,10 +61,17 @@ def test_demo_command(tmp_path, capsys):
     assert not list((tmp_path / "cli").glob("*.png"))
 
 
-@pytest.mark.slow
-def test_default_demo_under_two_minutes(tmp_path):
-    import time
+def test_default_methods_are_the_backprojection_cost_ones_and_all_is_every_method():
+    reconstruction._load_methods()
+    assert demo._methods() == list(demo.DEFAULT_METHODS)
+    assert set(demo.DEFAULT_METHODS) < set(reconstruction.METHODS)
+    assert demo._methods("all") == demo._methods(["all"]) == list(reconstruction.METHODS)
+    assert demo._methods(["lct", "bp"]) == ["lct", "bp"]
 
-    t0 = time.perf_counter()
+
+@pytest.mark.slow  # the default demo at its full size (its time: benchmarks/bench_demo.py)
+def test_default_demo_runs_its_default_methods(tmp_path, capsys):
     assert cli.main(["demo", "--out", str(tmp_path / "full")]) == 0
-    assert time.perf_counter() - t0 < 120
+    rows = json.loads((tmp_path / "full" / "metrics.json").read_text())["rows"]
+    assert [r["method"] for r in rows] == list(demo.DEFAULT_METHODS)
+    assert "--methods all" in capsys.readouterr().out

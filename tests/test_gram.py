@@ -64,7 +64,7 @@ def _explicit_gram(scan, time, grid, falloff):
     return np.stack(cols, axis=1)
 
 
-def test_psf_stack_is_the_psfs_one_by_one_with_one_compiled_backprojection():
+def test_psf_stack_is_the_psfs_one_by_one_with_one_compiled_backprojection(monkeypatch):
     """The kernel's PSFs as a stack: every PSF on a window of one shape (one compiled program);
     the fast path prepares one backprojection for the windows' union."""
     from nlosjax.baselines import fastbp
@@ -85,6 +85,13 @@ def test_psf_stack_is_the_psfs_one_by_one_with_one_compiled_backprojection():
     # wall (the first PSF sits 1.5 voxels from it) 5 % already with a window of its own
     for j, bound in enumerate((0.1, 1e-2, 1e-2)):
         err = np.linalg.norm(fast[j] - stack[j]) / np.linalg.norm(stack[j])
+        assert err < bound, (j, err)
+    # past the union's size limit every window gets a plan of its own: the same PSFs
+    monkeypatch.setattr(fastbp, "WINDOWS_UNION_MAX_BYTES", 0)
+    own = np.asarray(gram.psf_stack(SCAN, TIME, grid, pts, kernel_shape=ks, fast_bp=True))
+    assert np.all(own[0, :, :, :3] == 0)
+    for j, bound in enumerate((0.1, 1e-2, 1e-2)):
+        err = np.linalg.norm(own[j] - stack[j]) / np.linalg.norm(stack[j])
         assert err < bound, (j, err)
     with pytest.raises(ValueError, match="points"):
         gram.psf_stack(SCAN, TIME, grid, pts[:, :2])

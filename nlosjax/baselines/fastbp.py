@@ -93,6 +93,9 @@ __all__ = ["fast_confocal_backproject", "fast_backprojection_applies", "FastBack
 DEFAULT_OVERSAMPLE = 1.0
 LATERAL = ("auto", "matmul", "fft")
 MATMUL_MAX = 160  # lateral="auto": dense products up to this many columns per axis
+# fast_backproject_windows: one plan for the windows' union while its dense lateral operators
+# stay under this size (a 64² scan's kernel into 64³: 0.4–0.6 GB), a plan per window beyond
+WINDOWS_UNION_MAX_BYTES = 2**30
 _TAPER = 12  # ladder nodes of the cos² taper at each end
 _R_FLOOR = 0.1  # r_ref >= this fraction of the largest half path in use
 _RATIO_TOL = 1e-3
@@ -590,7 +593,9 @@ def fast_backproject_windows(scan: Scan, time: TimeAxis, los, shape, voxel_size,
     Built for the PSFs of a kernel (:func:`nlosjax.gram.psf_stack`): one plan is prepared for
     the windows' union, and each window reads its rows of the union's lateral and depth
     operators (one host build and one compiled program instead of a build and a compilation
-    per PSF: on a 64×64 scan into a 64³ grid those were 3/4 of a 48 s calibration).
+    per PSF: a 32×32 scan's kernel into 32³ took 9.3 s instead of 19.9 s). Where the union's
+    dense lateral operators would pass :data:`WINDOWS_UNION_MAX_BYTES` (scans and grids of
+    hundreds of columns), each window gets a plan of its own instead, as before.
 
     Parameters
     ----------
@@ -634,6 +639,14 @@ def fast_backproject_windows(scan: Scan, time: TimeAxis, los, shape, voxel_size,
     n_union[2] -= skip
     lo_u = los.min(axis=0) + np.array([0.0, 0.0, skip * h[2]])
     union = VolumeGrid(lo_u, lo_u + n_union * h, tuple(int(n) for n in n_union))
+    it = range(len(los)) if progress is None else progress(range(len(los)))
+    sizes = fast_backprojection_sizes(scan, time, union, interp=interp, oversample=oversample,
+                                      lateral="matmul")
+    (n_sx, n_sy), F = sizes["scan_shape"], sizes["frequencies"]
+    item = jnp.dtype(jnp.float32 if dtype is None else dtype).itemsize
+    if 3 * F * (n_union[0] * n_sx + n_sy * n_union[1]) * item > WINDOWS_UNION_MAX_BYTES:
+        return jnp.stack([_own_window(scan, time, los[j], shape, h, skip - off[j, 2], datas[j],
+                                      interp, oversample, dtype) for j in it])
     plan = fast_backprojector(scan, time, union, falloff=False, interp=interp, cosines=False,
                               oversample=oversample, lateral="matmul", dtype=dtype, cache=False)
     kz = shape[2]
@@ -642,9 +655,23 @@ def fast_backproject_windows(scan: Scan, time: TimeAxis, los, shape, voxel_size,
     depth = tuple(jnp.concatenate([jnp.zeros((kz, a.shape[1]), a.dtype), a]) for a in plan.depth)
     offsets = jnp.asarray(np.stack([off[:, 0], off[:, 1], off[:, 2] - skip + kz], axis=1),
                           jnp.int32)
-    it = range(len(los)) if progress is None else progress(range(len(los)))
     return jnp.stack([_apply_window(plan, depth, jnp.asarray(datas[j], plan.q_ladder.dtype),
                                     offsets[j], shape) for j in it])
+
+
+def _own_window(scan, time, lo, shape, h, first, data, interp, oversample, dtype):
+    """One window by a plan of its own (lateral route "auto"), from its layer ``first`` (the
+    first at or past ``z_min``) on; the layers before are zero."""
+    first = max(0, int(first))
+    if first >= shape[2]:
+        return jnp.zeros(shape, jnp.float32 if dtype is None else dtype)
+    z = lo[2] + first * h[2]
+    sub = VolumeGrid([lo[0], lo[1], z], [lo[0] + shape[0] * h[0], lo[1] + shape[1] * h[1],
+                                         lo[2] + shape[2] * h[2]],
+                     (shape[0], shape[1], shape[2] - first))
+    vals = fast_backprojector(scan, time, sub, falloff=False, interp=interp,
+                              oversample=oversample, dtype=dtype, cache=False)(jnp.asarray(data))
+    return jnp.pad(vals, ((0, 0), (0, 0), (first, 0)))
 
 
 @functools.partial(jax.jit, static_argnames=("shape",))

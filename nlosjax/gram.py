@@ -174,6 +174,8 @@ def psf_stack(scan: Scan, time: TimeAxis, grid: VolumeGrid, points, *, falloff: 
     if fast_bp and not falloff:
         from .baselines import fastbp
 
+        # the test reads the scan and the grid's first depth: one voxel at first_z stands in
+        # for every window
         applies = first_z is not None and fastbp.fast_backprojection_applies(
             scan, VolumeGrid([0.0, 0.0, first_z - h[2] / 2], [h[0], h[1], first_z + h[2] / 2],
                              (1, 1, 1)))

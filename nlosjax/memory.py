@@ -356,10 +356,21 @@ class _Model:
                 - np.asarray(shape) * h / 2
             lo[2] = float(np.asarray(g.lo)[2])  # the windows' union stays in front of the wall
             union = VolumeGrid(lo, lo + np.asarray(shape) * h, shape)
-            sizes = self.fast_sizes(p.time, union, opt.get("interp", "linear"),
-                                    float(kopt.get("oversample", 1.0)), "matmul")
+            over = float(kopt.get("oversample", 1.0))
+            sizes = self.fast_sizes(p.time, union, opt.get("interp", "linear"), over, "matmul")
             if sizes is not None:
-                psf_bp = _fast_bp(p, sizes, shape)
+                from .baselines import fastbp as FB
+
+                (sx, sy), F = sizes["scan_shape"], sizes["frequencies"]
+                dense = 3 * F * (shape[0] * sx + sy * shape[1]) * p.item
+                if dense <= FB.WINDOWS_UNION_MAX_BYTES:
+                    psf_bp = _fast_bp(p, sizes, shape)
+                else:  # past it every window gets a plan of its own (route "auto")
+                    lo[:2] += spread[:2] * h[:2] / 2
+                    window = VolumeGrid(lo, lo + np.asarray(ks) * h, ks)
+                    own = self.fast_sizes(p.time, window, opt.get("interp", "linear"), over)
+                    if own is not None:
+                        psf_bp = _fast_bp(p, own, ks)
         return stack + psf_bp
 
     def _gram(self, p, opt):

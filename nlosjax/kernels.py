@@ -159,6 +159,91 @@ def _sample_points(grid: VolumeGrid, n: int, fractions=None):
     return np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=-1)
 
 
+def _mirror_symmetries(scan: Scan, grid: VolumeGrid, n: int, fractions) -> tuple[str, ...]:
+    """The lateral symmetries of the calibration under which the Gram is equivariant:
+    ``"x"``, ``"y"`` (mirrors through the grid's centre) and ``"xy"`` (swapping x and y).
+
+    A symmetry counts when the scan's point sets (confocal or exhaustive) map onto themselves
+    to 10⁻⁵ of the scan's extent, every normal is the wall's ``(0, 0, 1)``, the grid (and for
+    ``"xy"`` its lateral size) maps onto itself, and so do the sample fractions. Then the PSF
+    at a mirrored point is the mirrored PSF, exactly up to rounding.
+    """
+    from scipy.spatial import cKDTree
+
+    if scan.kind not in ("confocal", "exhaustive"):
+        return ()
+    f = np.asarray(fractions if fractions is not None else (np.arange(n) + 0.5) / n, np.float64)
+    if not np.allclose(f + f[::-1], 1.0, atol=1e-9) or np.any(np.diff(f) <= 0):
+        return ()
+    sets = [np.asarray(p, np.float64) for p in (scan.laser_points, scan.sensor_points)
+            if p is not None]
+    normals = [np.asarray(v, np.float64) for v in (scan.laser_normals, scan.sensor_normals)
+               if v is not None]
+    if not all(np.allclose(v, [0.0, 0.0, 1.0], atol=1e-6) for v in normals):
+        return ()
+    lo, hi = np.asarray(grid.lo, np.float64), np.asarray(grid.hi, np.float64)
+    c = (lo + hi) / 2
+    extent = max(float(np.ptp(np.concatenate(sets)[:, :2])), 1e-3)
+    # the sample points snapped to voxel centres (gram.psf) must mirror too: a fraction that
+    # falls on a voxel face rounds half to even and breaks it (f·N whole); the middle sample
+    # of an odd n is never mirrored onto another point
+    snapped = [np.round(f * grid.shape[a] - 0.5) for a in range(2)]
+    mirrors = [bool(np.all((s_ + s_[::-1])[: n // 2] == grid.shape[a] - 1))
+               for a, s_ in enumerate(snapped)]
+    moves = {"x": lambda q: np.stack([2 * c[0] - q[:, 0], q[:, 1], q[:, 2]], 1),
+             "y": lambda q: np.stack([q[:, 0], 2 * c[1] - q[:, 1], q[:, 2]], 1),
+             "xy": lambda q: np.stack([c[0] + q[:, 1] - c[1], c[1] + q[:, 0] - c[0], q[:, 2]], 1)}
+    out = []
+    for name, move in moves.items():
+        if name == "xy" and not (grid.shape[0] == grid.shape[1] and
+                                 np.isclose(hi[0] - lo[0], hi[1] - lo[1], rtol=1e-9)):
+            continue
+        if name in ("x", "y") and not mirrors["xy".index(name)]:
+            continue
+        if all(np.all(cKDTree(q).query(move(q))[0] <= 1e-5 * extent) for q in sets):
+            out.append(name)
+    return tuple(out)
+
+
+def _orbits(n: int, symmetries) -> tuple[np.ndarray, list]:
+    """For the ``n³`` sample points (x-major, as :func:`_sample_points`): the representatives
+    to compute and, per point, ``(representative, transpose, flip_x, flip_y)`` giving its PSF
+    from the representative's (transpose the lateral axes first, then flip)."""
+    ops = [(t, fx, fy) for t in ((0, 1) if "xy" in symmetries else (0,))
+           for fx in ((0, 1) if "x" in symmetries else (0,))
+           for fy in ((0, 1) if "y" in symmetries else (0,))]
+
+    def act(op, i, j):
+        t, fx, fy = op
+        if t:
+            i, j = j, i
+        return (n - 1 - i if fx else i), (n - 1 - j if fy else j)
+
+    reps, how = [], []
+    for i in range(n):
+        for j in range(n):
+            for k in range(n):
+                # the orbit's smallest (i, j) computes; this point applies the op reaching it
+                rep = min(act(op, i, j) for op in ops)
+                op = next(op for op in ops if act(op, *rep) == (i, j))
+                r = (rep[0] * n + rep[1]) * n + k
+                if r not in reps:
+                    reps.append(r)
+                how.append((reps.index(r), *op))
+    return np.asarray(reps), how
+
+
+def _apply_op(psf, transpose, flip_x, flip_y):
+    """A PSF under a lateral symmetry: the lateral axes swapped, then flipped."""
+    if transpose:
+        psf = jnp.transpose(psf, (1, 0, 2))
+    if flip_x:
+        psf = psf[::-1]
+    if flip_y:
+        psf = psf[:, ::-1]
+    return psf
+
+
 def rank1(stack):
     """Best rank-1 fit of the rows of ``stack`` (n, K): ``(kernel, coefficients, energy)``.
 
@@ -185,6 +270,11 @@ def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: boo
                    pair_chunk=None, fast_bp: bool | str = "auto",
                    oversample: float = 1.0) -> Kernel:
     """Kernel from PSFs at ``n_samples³`` points of the grid, aligned, rank-1 (SVD).
+
+    Where the setup is mirror-symmetric about the grid's centre (a scan centred on the grid,
+    normals ``(0, 0, 1)``), one PSF per orbit of the symmetries is computed and the others are
+    its mirror images (9 of 27 for a square scan; ``info["symmetries"]``,
+    ``info["n_psfs_computed"]``): the same kernel to float32 rounding.
 
     Parameters
     ----------
@@ -224,11 +314,19 @@ def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: boo
     if hit is not None:
         return hit
     pts = _sample_points(grid, n_samples, fractions)
-    stack = psf_stack(scan, time, grid, pts, falloff=falloff, interp=interp, power=q,
-                      kernel_shape=ks, pair_chunk=pair_chunk, fast_bp=fast_bp,
-                      oversample=oversample, desc="kernel PSFs")
+    # mirror-symmetric setups (a scan centred on the grid): the PSFs at mirrored points are
+    # mirrored PSFs, so one per orbit is computed (9 of 27 for a square scan)
+    sym = _mirror_symmetries(scan, grid, n_samples, fractions)
+    if ks[0] != ks[1]:  # a swap of the lateral axes needs a square kernel grid
+        sym = tuple(s_ for s_ in sym if s_ != "xy")
+    reps, how = _orbits(n_samples, sym)
+    computed = psf_stack(scan, time, grid, pts[reps], falloff=falloff, interp=interp, power=q,
+                         kernel_shape=ks, pair_chunk=pair_chunk, fast_bp=fast_bp,
+                         oversample=oversample, desc="kernel PSFs")
+    stack = jnp.stack([_apply_op(computed[r], t, fx, fy) for r, t, fx, fy in how])
     kernel, coef, energy = rank1(stack)
     info = {"energy_fraction": float(energy), "n_psfs": int(len(pts)),
+            "n_psfs_computed": int(len(reps)), "symmetries": list(sym),
             "coefficients": [float(c) for c in np.asarray(coef)],
             "sample_points": np.asarray(pts).tolist(), "cached": False}
     k = Kernel(kernel, q, "sampled", info)

@@ -173,6 +173,27 @@ def test_rank1_recovers_an_exact_rank_one_stack():
     np.testing.assert_allclose(np.mean(coef), 1.0)
 
 
+@pytest.mark.parametrize("shape, shift, expect, computed", [
+    ((8, 8, 5), 0.0, ["x", "y", "xy"], 9),
+    ((12, 12, 5), 0.0, ["xy"], 18),  # the fractions 1/6, 5/6 fall on voxel faces: no mirror
+    ((8, 8, 5), 0.05, ["y"], 18),  # the scan off the grid's centre in x
+])
+def test_sampled_kernel_from_one_psf_per_mirror_orbit_equals_all_27(monkeypatch, shape, shift,
+                                                                    expect, computed):
+    scan = nj.Scan.confocal(nj.Scan.grid((shift, 0.0), 0.6, (16, 16)), grid_shape=(16, 16))
+    grid = nj.VolumeGrid([-0.1, -0.1, 0.3], [0.1, 0.1, 0.5], shape)
+    k = kernels.sampled_kernel(scan, TIME, grid, cache=False, fast_bp=False)
+    assert k.info["symmetries"] == expect
+    assert k.info["n_psfs_computed"] == computed
+    monkeypatch.setattr(kernels, "_mirror_symmetries", lambda *a: ())
+    full = kernels.sampled_kernel(scan, TIME, grid, cache=False, fast_bp=False)
+    assert full.info["n_psfs_computed"] == 27
+    # the mirrored PSFs are the computed ones to float32 rounding (measured 4e-7)
+    a, b = np.asarray(k.values), np.asarray(full.values)
+    assert np.linalg.norm(a - b) / np.linalg.norm(b) < 16 * EPS32
+    assert abs(k.info["energy_fraction"] - full.info["energy_fraction"]) < 16 * EPS32
+
+
 def test_kernel_cache_roundtrip(tmp_path):
     k1 = kernels.sampled_kernel(SCAN, TIME, GRID, cache=tmp_path)
     assert not k1.info["cached"] and len(list(tmp_path.glob("*.npz"))) == 1

@@ -273,8 +273,8 @@ def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: boo
 
     Where the setup is mirror-symmetric about the grid's centre (a scan centred on the grid,
     normals ``(0, 0, 1)``), one PSF per orbit of the symmetries is computed and the others are
-    its mirror images (9 of 27 for a square scan; ``info["symmetries"]``,
-    ``info["n_psfs_computed"]``): the same kernel to float32 rounding.
+    its mirror images (9 of 27 for a square scan; ``info["symmetries"]``, e.g. ``"x,y,xy"``,
+    and ``info["n_psfs_computed"]``): the same kernel to float32 rounding.
 
     Parameters
     ----------
@@ -326,7 +326,7 @@ def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: boo
     stack = jnp.stack([_apply_op(computed[r], t, fx, fy) for r, t, fx, fy in how])
     kernel, coef, energy = rank1(stack)
     info = {"energy_fraction": float(energy), "n_psfs": int(len(pts)),
-            "n_psfs_computed": int(len(reps)), "symmetries": list(sym),
+            "n_psfs_computed": int(len(reps)), "symmetries": ",".join(sym),
             "coefficients": [float(c) for c in np.asarray(coef)],
             "sample_points": np.asarray(pts).tolist(), "cached": False}
     k = Kernel(kernel, q, "sampled", info)

@@ -183,7 +183,7 @@ def test_sampled_kernel_from_one_psf_per_mirror_orbit_equals_all_27(monkeypatch,
     scan = nj.Scan.confocal(nj.Scan.grid((shift, 0.0), 0.6, (16, 16)), grid_shape=(16, 16))
     grid = nj.VolumeGrid([-0.1, -0.1, 0.3], [0.1, 0.1, 0.5], shape)
     k = kernels.sampled_kernel(scan, TIME, grid, cache=False, fast_bp=False)
-    assert k.info["symmetries"] == expect
+    assert k.info["symmetries"] == ",".join(expect)
     assert k.info["n_psfs_computed"] == computed
     monkeypatch.setattr(kernels, "_mirror_symmetries", lambda *a: ())
     full = kernels.sampled_kernel(scan, TIME, grid, cache=False, fast_bp=False)

@@ -57,7 +57,6 @@ def test_log_of_quadratic_is_exact_in_the_interior():
     np.testing.assert_allclose(out[inner], 6.0, rtol=0, atol=tol)
 
 
-@pytest.mark.slow  # 9 s on 2 cores
 def test_log_does_not_change_with_voxel_size():
     """The same continuous blob at two resolutions gives the same LoG at the same points,
     while the scale-less voxel Laplacian changes by the factor h² between them."""

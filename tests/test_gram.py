@@ -150,7 +150,6 @@ def test_gram_convolution_against_explicit_gram_reports_error(falloff):
     assert err_shift > 1.5 * err
 
 
-@pytest.mark.slow  # 14 s on 2 cores
 def test_small_wall_breaks_assumption_and_is_reported():
     small = nj.Scan.confocal(nj.Scan.grid((0.0, 0.0), 0.1, (6, 6)))
     wide = nj.Scan.confocal(nj.Scan.grid((0.0, 0.0), 2.0, (16, 16)))
@@ -221,7 +220,6 @@ def test_kernel_cache_roundtrip(tmp_path):
     np.testing.assert_allclose(k3.values, k1.values)
 
 
-@pytest.mark.slow  # 7 s: a float64 kernel besides the float32 one (the round trip stays default)
 def test_kernel_cache_is_per_dtype(tmp_path):
     """A kernel cached by a float32 run is not served to a float64 run of the same geometry
     (binary fractions: the same numbers in both precisions, so the geometry alone cannot tell

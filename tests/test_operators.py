@@ -163,8 +163,7 @@ def test_reciprocity(cosines):
                                    atol=T_QUANT * float(jnp.abs(fa).max()))
 
 
-# nearest (6.6 s) runs with -m slow: the linear case runs the same code paths
-@pytest.mark.parametrize("interp", [pytest.param("nearest", marks=pytest.mark.slow), "linear"])
+@pytest.mark.parametrize("interp", ["nearest", "linear"])
 def test_confocal_equals_pairs_with_l_equal_s(interp):
     scan = make_scan("confocal")
     pairs = nj.Scan.pairs(scan.sensor_points, scan.sensor_points, scan.sensor_normals,
@@ -195,10 +194,7 @@ def test_exhaustive_equals_explicit_pairs(interp):
              nj.backproject_data(pairs, TIME, y, GRID, **opts))
 
 
-# confocal covers the chunking code path in the default suite; the exhaustive one (11 s), a single
-# laser (the exhaustive path again) and arbitrary pairs (7-8 s each) run with -m slow
-@pytest.mark.parametrize("kind", [k if k == "confocal" else
-                                  pytest.param(k, marks=pytest.mark.slow) for k in KINDS])
+@pytest.mark.parametrize("kind", KINDS)
 def test_results_independent_of_chunk_sizes(kind):
     scan = make_scan(kind)
     rho = RNG.random(GRID.shape)

@@ -62,8 +62,7 @@ def test_separable_proxes_closed_forms():
     assert not s.value(-jnp.ones(3)) < np.inf
 
 
-# the isotropic case (11 s) runs with -m slow; the anisotropic one in the default suite
-@pytest.mark.parametrize("isotropic", [pytest.param(True, marks=pytest.mark.slow), False])
+@pytest.mark.parametrize("isotropic", [True, False])
 def test_tv_prox_against_brute_force(isotropic):
     v = jnp.asarray(RNG.random((3, 3, 2)))
     tv = P.TV(1.0, isotropic=isotropic, iterations=3000)
@@ -146,7 +145,6 @@ def test_solvers_against_closed_form_quadratic(solver):
     np.testing.assert_allclose(sol.value, x_true, rtol=0, atol=8 * 2.3 * EPS32 * x_true.max())
 
 
-@pytest.mark.slow  # 12 s: two TV solves to 1e-4 (each solver's closed-form tests stay default)
 def test_fista_and_admm_agree_with_tv():
     K = np.exp(-np.sum(np.stack(np.meshgrid(*[np.arange(-2, 3)] * 3, indexing="ij")) ** 2,
                       axis=0) / 2.0)

@@ -62,7 +62,6 @@ def test_moveout_is_exact_below_the_midpoint():
     assert abs(peak - 2 * z) <= 0.005, peak
 
 
-@pytest.mark.slow  # 11 s on 2 cores
 def test_single_laser_shrinks_the_sensor_grid():
     laser = np.array([0.1, 0.05, 0.0])
     sensors = nj.Scan.grid((0.0, 0.0), 0.5, (12, 12))

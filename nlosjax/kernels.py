@@ -25,7 +25,7 @@ import numpy as np
 from . import _atomic
 from .analytic import analytic_kernel
 from .geometry import Scan, TimeAxis, VolumeGrid
-from .gram import GramOperator, depth_power, depth_weight, kernel_shape_for, psf, psf_stack
+from .gram import GramOperator, _snap, depth_power, depth_weight, kernel_shape_for, psf, psf_stack
 from .operators import backproject_data, forward
 from .progress import progress
 
@@ -186,10 +186,12 @@ def _mirror_symmetries(scan: Scan, grid: VolumeGrid, n: int, fractions) -> tuple
     extent = max(float(np.ptp(np.concatenate(sets)[:, :2])), 1e-3)
     # the sample points snapped to voxel centres (gram.psf) must mirror too: a fraction that
     # falls on a voxel face rounds half to even and breaks it (f·N whole); the middle sample
-    # of an odd n is never mirrored onto another point
-    snapped = [np.round(f * grid.shape[a] - 0.5) for a in range(2)]
-    mirrors = [bool(np.all((s_ + s_[::-1])[: n // 2] == grid.shape[a] - 1))
-               for a, s_ in enumerate(snapped)]
+    # of an odd n is never mirrored onto another point. Snapped centres sit on the voxel
+    # lattice, so a mismatch is a whole voxel: a quarter voxel tells them apart
+    snapped = np.array([_snap(grid, lo + fi * (hi - lo)) for fi in f])  # (n, 3) on the diagonal
+    h = np.asarray(grid.voxel_size, np.float64)
+    mirrors = [bool(np.allclose((snapped[:, a] + snapped[::-1, a])[: n // 2], 2 * c[a],
+                                rtol=0, atol=0.25 * h[a])) for a in range(2)]
     moves = {"x": lambda q: np.stack([2 * c[0] - q[:, 0], q[:, 1], q[:, 2]], 1),
              "y": lambda q: np.stack([q[:, 0], 2 * c[1] - q[:, 1], q[:, 2]], 1),
              "xy": lambda q: np.stack([c[0] + q[:, 1] - c[1], c[1] + q[:, 0] - c[0], q[:, 2]], 1)}

@@ -361,9 +361,7 @@ class _Model:
             if sizes is not None:
                 from .baselines import fastbp as FB
 
-                (sx, sy), F = sizes["scan_shape"], sizes["frequencies"]
-                dense = 3 * F * (shape[0] * sx + sy * shape[1]) * p.item
-                if dense <= FB.WINDOWS_UNION_MAX_BYTES:
+                if FB.windows_share_union(sizes, shape, p.item):
                     psf_bp = _fast_bp(p, sizes, shape)
                 else:  # past it every window gets a plan of its own (route "auto")
                     lo[:2] += spread[:2] * h[:2] / 2

@@ -642,9 +642,8 @@ def fast_backproject_windows(scan: Scan, time: TimeAxis, los, shape, voxel_size,
     it = range(len(los)) if progress is None else progress(range(len(los)))
     sizes = fast_backprojection_sizes(scan, time, union, interp=interp, oversample=oversample,
                                       lateral="matmul")
-    (n_sx, n_sy), F = sizes["scan_shape"], sizes["frequencies"]
     item = jnp.dtype(jnp.float32 if dtype is None else dtype).itemsize
-    if 3 * F * (n_union[0] * n_sx + n_sy * n_union[1]) * item > WINDOWS_UNION_MAX_BYTES:
+    if not windows_share_union(sizes, union.shape, item):
         return jnp.stack([_own_window(scan, time, los[j], shape, h, skip - off[j, 2], datas[j],
                                       interp, oversample, dtype) for j in it])
     plan = fast_backprojector(scan, time, union, falloff=False, interp=interp, cosines=False,
@@ -657,6 +656,15 @@ def fast_backproject_windows(scan: Scan, time: TimeAxis, los, shape, voxel_size,
                           jnp.int32)
     return jnp.stack([_apply_window(plan, depth, jnp.asarray(datas[j], plan.q_ladder.dtype),
                                     offsets[j], shape) for j in it])
+
+
+def windows_share_union(sizes: dict, union_shape, itemsize: int) -> bool:
+    """Whether :func:`fast_backproject_windows` prepares one plan for the windows' union: its
+    dense lateral chirp matrices (``sizes`` from :func:`fast_backprojection_sizes` with
+    ``lateral="matmul"``) stay within :data:`WINDOWS_UNION_MAX_BYTES`."""
+    (n_sx, n_sy), F = sizes["scan_shape"], sizes["frequencies"]
+    dense = 3 * F * (union_shape[0] * n_sx + n_sy * union_shape[1]) * itemsize
+    return dense <= WINDOWS_UNION_MAX_BYTES
 
 
 def _own_window(scan, time, lo, shape, h, first, data, interp, oversample, dtype):

@@ -90,7 +90,7 @@ def _geometry_key(scan: Scan, time: TimeAxis, grid: VolumeGrid, **options) -> st
     themselves: translation-invariant) and the options. Lengths are rounded to 1 µm first
     (translating float coordinates rounds differently; 1 µm is under 10⁻³ of any bin or voxel
     of an NLOS setup). A capture cropped to the bins the grid reaches (``reconstruct`` and
-    ``nlosjax.plan`` crop before calibrating) has the same window as the uncropped one.
+    ``nlosjax.planning`` crop before calibrating) has the same window as the uncropped one.
     """
     h = hashlib.sha256()
     # the computation dtype (the grid's) is part of the key: a float32 kernel must not be

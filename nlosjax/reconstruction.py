@@ -75,7 +75,7 @@ def check_options(method, options) -> None:
 
 def default_method(measurement: Measurement) -> tuple[str, str]:
     """``(method, why)``: what ``method=None`` runs on this capture (``reconstruct``,
-    ``nlosjax.plan``)."""
+    ``nlosjax.plan``, :mod:`nlosjax.planning`)."""
     del measurement  # every scan: the paper's method is the cheapest accurate least squares
     return "gram-wiener", ("least squares by one backprojection and a Wiener deconvolution "
                            "with the Gram kernel (paper §4): sharper than bp and fbp on the "

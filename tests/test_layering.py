@@ -2,7 +2,7 @@
 
 Core: the top-level modules of ``nlosjax`` (physics, operators, Gram, kernels, solvers).
 Backends: ``baselines`` (fast confocal, LCT, f-k) and ``distributed`` (sharded). Above both:
-``plan`` (``nlosjax.plan`` chooses the backend once per capture; it imports the core and the
+``planning`` (``nlosjax.planning`` chooses the backend once per capture; it imports the core and the
 backends, no edge, and nothing in the core imports it). Edges: ``io``,
 ``simulate``, ``device``, ``config`` and the command line. The core must never import an edge,
 not even inside a function. It still reaches into the backends in a few places (choosing the
@@ -18,7 +18,7 @@ from pathlib import Path
 PKG = Path(__file__).resolve().parents[1] / "nlosjax"
 EDGES = {"io", "simulate", "device", "config", "cli", "__main__"}
 BACKENDS = {"baselines", "distributed"}
-PLANNERS = {"plan"}
+PLANNERS = {"planning"}
 # (core module, backend package) pairs that exist today (function-level imports)
 BACKEND_HOOKS = {("gram", "baselines"), ("deconv", "baselines"), ("deconv", "distributed"),
                  ("operators", "distributed"),

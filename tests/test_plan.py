@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import nlosjax as nj
-from nlosjax.plan import PURE_METHODS, plan
+from nlosjax.planning import PURE_METHODS, plan
 
 RNG = np.random.default_rng(7)
 GRID = nj.VolumeGrid([-0.2, -0.2, 0.25], [0.2, 0.2, 0.5], (8, 8, 6))
@@ -267,3 +267,10 @@ def test_lambda_chosen_once_equals_gcv_inside_the_apply_on_the_planning_capture(
                                atol=1e-6 * float(jnp.abs(p_apply(capture)).max()))
     with pytest.raises(ValueError, match="lambda_rule"):
         plan(capture, GRID, "gram-wiener", lambda_rule="sometimes", **ANALYTIC)
+
+
+def test_nj_plan_stays_the_function_after_its_module_is_imported():
+    import importlib
+
+    importlib.import_module("nlosjax.planning")
+    assert callable(nj.plan) and nj.plan is plan

@@ -3,6 +3,9 @@
 * :func:`lct` — the light-cone transform (O'Toole et al., Nature 2018), ``method="lct"``;
 * :func:`fk` — f-k migration with Stolt interpolation (Lindell et al., SIGGRAPH 2019),
   ``method="fk"``;
+* :func:`phasor` — phasor-field virtual waves with fast Rayleigh–Sommerfeld diffraction
+  (Liu et al., Nature 2019; Nat. Commun. 2020), ``method="phasor"``, for confocal, 5D and
+  single-laser scans (any scan by backprojecting the filtered transients);
 * :func:`nmo_to_confocal` — normal moveout of non-confocal (5D, single-laser) transients to
   approximately confocal ones, so LCT and f-k run on those scans (``nmo=True``);
 * :func:`fast_confocal_backproject` — the backprojection of a confocal planar grid scan as a
@@ -11,7 +14,7 @@
 * :func:`lattice_grid` — the voxel grid whose lateral voxels are the scan points (the native
   lattice of LCT and f-k).
 
-Importing this package registers the ``"lct"`` and ``"fk"`` methods of
+Importing this package registers the ``"lct"``, ``"fk"`` and ``"phasor"`` methods of
 :func:`nlosjax.reconstruct`.
 """
 
@@ -28,6 +31,7 @@ from .fastbp import (
 from .fk import fk
 from .lct import lct
 from .nmo import nmo_to_confocal
+from .phasor import phasor
 
 __all__ = [
     "ConfocalLattice",
@@ -41,4 +45,5 @@ __all__ = [
     "lattice_grid",
     "lct",
     "nmo_to_confocal",
+    "phasor",
 ]

@@ -117,7 +117,7 @@ class FKSetup:
     def psi(self, measurement, phi=None):
         """Step 0 per column: the amplitude ``√(i·t²)`` with the wall at sample 0,
         ``(N_x, N_y, M)``, from a Measurement or its data array; ``phi`` (default the
-        setup's) may be traced (:mod:`nlosjax.plan`)."""
+        setup's) may be traced (:mod:`nlosjax.planning`)."""
         dt = self.dt
         d = lattice_data(measurement, self.lat)[:, :, self.drop:].astype(dt)
         m = self.n[2]

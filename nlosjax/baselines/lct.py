@@ -138,7 +138,7 @@ def _lct_core(d, src_edges, v_edges, n0, w0, w1, inv_snr, shape, n, power):
 
 def source_edges(t0, w, k0: int, n_t: int, xp=np):
     """``v = (p/2)²`` at the path edges of bins ``k0 .. n_t`` (m²), the resampling's source
-    grid; ``xp=jax.numpy`` for a traced ``t0`` (:mod:`nlosjax.plan`)."""
+    grid; ``xp=jax.numpy`` for a traced ``t0`` (:mod:`nlosjax.planning`)."""
     edges = t0 + w * xp.arange(k0, n_t + 1)
     return (xp.maximum(edges, 0.0) / 2) ** 2
 

@@ -19,6 +19,7 @@ format                file                                               reader
 ``conv_nlos``         .mat (v5/v7/v7.3) with an ``NLOSDATA`` struct      :func:`read_conv_nlos`
 ``stanford_lct``      .mat with ``rect_data`` and ``width``              :func:`read_stanford_lct`
 ``stanford_fk``       .mat with ``meas`` (+ ``tofgrid``)                 :func:`read_stanford_fk`
+``phasor_mat``        .mat with a ``dataset`` struct (phasor fields)     :func:`read_phasor_mat`
 ``tal``               HDF5 with ``H`` (tal, and nlosjax's own files)     :func:`read_tal`
 ``znlos``             HDF5 with ``data`` and ``deltaT``                  :func:`read_znlos`
 ``exr``               OpenEXR stack (folder or multi-part file)          :func:`read_exr`
@@ -36,6 +37,7 @@ from ._common import C, FormatError, UnknownFormatError
 from .conv_nlos import paper_grid, read_conv_nlos
 from .export import export_nifti, export_tiff
 from .exr import read_exr, write_exr
+from .phasor_mat import read_phasor_mat
 from .stanford import FK_REFERENCE, LCT_REFERENCE, read_stanford_fk, read_stanford_lct
 from .tal import read_tal, write_tal
 from .utils import (
@@ -67,6 +69,7 @@ __all__ = [
     "read_conv_nlos",
     "read_stanford_lct",
     "read_stanford_fk",
+    "read_phasor_mat",
     "read_tal",
     "write_tal",
     "read_znlos",
@@ -88,6 +91,7 @@ FORMATS = {
     "conv_nlos": read_conv_nlos,
     "stanford_lct": read_stanford_lct,
     "stanford_fk": read_stanford_fk,
+    "phasor_mat": read_phasor_mat,
     "tal": read_tal,
     "znlos": read_znlos,
     "exr": read_exr,
@@ -111,12 +115,14 @@ def _mat_format(path: Path) -> str:
         return "stanford_lct"
     if "meas" in names:
         return "stanford_fk"
+    if "dataset" in names:
+        return "phasor_mat"
     if names == {"tofgrid"} or names == {"tofgrid", "pos"}:
         raise UnknownFormatError(path, "tofgrid", "this is an f-k calibration file (tof.mat); "
                                                   "load the meas file with tofgrid= this file")
     raise UnknownFormatError(path, None, f"a .mat file with variables {sorted(names)}: none of "
                                          "NLOSDATA (conv_nlos), rect_data (Stanford LCT), meas "
-                                         "(Stanford f-k)")
+                                         "(Stanford f-k), dataset (phasor-field phasor_mat)")
 
 
 def _hdf5_format(path: Path) -> str:

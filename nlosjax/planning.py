@@ -1,4 +1,8 @@
-"""``nlosjax.plan``: decide once from the capture, then apply a pure function.
+"""``nlosjax.planning``: ``nlosjax.plan`` decides once from the capture; the plan it returns
+is applied as a pure function.
+
+(The module is not called ``plan``: a submodule of that name would replace the function
+``nlosjax.plan`` on the package as soon as it is imported.)
 
 ``plan(measurement, grid=None, method=None, **options)`` runs on the host with concrete values
 and decides everything that depends on the capture's structure: the grid (when none is given),
@@ -12,7 +16,7 @@ under ``jax.jit``, ``jax.grad`` and ``jax.vmap``, and another capture of the sam
 the same compiled program (:meth:`Plan.apply`).
 
 The planned methods are ``bp``, ``fbp``, ``gram-wiener``, ``gram-cg`` (differentiated through
-its solution, not its iterations), ``lct`` and ``fk``; ``method=None``
+its solution, not its iterations), ``lct``, ``fk`` and ``phasor``; ``method=None``
 picks ``gram-wiener`` (least squares at about the cost of one backprojection, paper §4). The
 other registered methods (iterative priors, full-operator solves) are planned too but applied
 eagerly (``Plan.pure`` is False): use :func:`nlosjax.reconstruct` for them.
@@ -39,7 +43,7 @@ from .reconstruction import default_method
 
 __all__ = ["Plan", "plan", "PURE_METHODS", "default_method"]
 
-PURE_METHODS = ("bp", "fbp", "gram-wiener", "gram-cg", "lct", "fk")
+PURE_METHODS = ("bp", "fbp", "gram-wiener", "gram-cg", "lct", "fk", "phasor")
 BACKPROJECTIONS = ("auto", "fast-confocal", "voxel")
 
 
@@ -179,9 +183,22 @@ def _apply_fk(cfg, arrays, data, t0, scan_arrays):
     return st.finish(vol, False)
 
 
+def _apply_phasor(cfg, arrays, data, t0, scan_arrays):
+    from .baselines.phasor import run_backprojection, run_rsd
+
+    st, template, time = cfg
+    if st.propagation == "rsd":
+        _guard_points(scan_arrays)  # the sensor lattice (and the FFT sizes) are the plan's
+        return run_rsd(st, data, t0)
+    scan = _with_arrays(template, scan_arrays)
+    tm = eqx.tree_at(lambda t: (t.t0, t.bin_width), time,
+                     (jnp.asarray(t0, time.t0.dtype), arrays["bin_width"]))
+    return run_backprojection(st, scan, tm, data)
+
+
 _APPLY = {"bp": _apply_bp, "fbp": _apply_fbp, "gram-wiener": _apply_wiener,
           "gram-cg": _apply_gram_cg,
-          "lct": _apply_lct, "fk": _apply_fk}
+          "lct": _apply_lct, "fk": _apply_fk, "phasor": _apply_phasor}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -392,6 +409,8 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
     arrays = {"bin_width": jnp.asarray(time.bin_width, dt)}
     if method in ("lct", "fk"):
         cfg = _plan_lattice_method(method, cropped, grid, opts, arrays, info)
+    elif method == "phasor":
+        cfg = _plan_phasor(cropped, grid, opts, info)
     else:
         falloff = bool(opts.get("falloff", False))
         kind, why = _choose_backprojection(cropped, grid, backprojection, falloff,
@@ -509,6 +528,24 @@ def _plan_gram_cg(kind, bcfg, meas, grid, opts, arrays, info):
     info["solver"] = (f"{opts['solver']} on the Gram operator (its exact adjoint), rtol {rtol}, "
                       f"at most {int(opts['max_steps'])} steps; gradients through the solution")
     return (kind, bcfg, rtol, int(opts["max_steps"]), opts["solver"], warm)
+
+
+def _plan_phasor(meas, grid, opts, info):
+    from .baselines.phasor import phasor_setup
+
+    st = phasor_setup(meas.scan, meas.time, grid, wavelength=opts["wavelength"],
+                      cycles=opts["cycles"], propagation=opts["propagation"],
+                      output=opts["output"], dtype=opts.get("dtype"))
+    opts["wavelength"] = st.wavelength
+    pinfo = st.info()
+    info.update(backprojection=None if st.propagation == "rsd" else "voxel",
+                backprojection_reason=pinfo["propagation_reason"], phasor=pinfo)
+    if "fft_shape" in pinfo:
+        info["fft_shape"] = pinfo["fft_shape"]
+    scan = meas.scan
+    template = Scan(scan.kind, scan.laser_points, scan.sensor_points, scan.laser_normals,
+                    scan.sensor_normals, None)
+    return (st, template, meas.time)
 
 
 def _plan_lattice_method(method, meas, grid, opts, arrays, info):

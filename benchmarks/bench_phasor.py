@@ -14,6 +14,7 @@ Cases (``--cases``, comma separated; all by default):
 
 Outputs under ``--out`` (default ``benchmarks/figures/phasor``): ``<case>/summary.png`` (MIP
 images side by side), ``<case>/mip_<method>.png``, ``results.json`` with the machine named.
+``benchmarks/figures/phasor_<case>.png`` and ``phasor_results.json`` are copies of a run.
 
 Run:  python benchmarks/bench_phasor.py [--cases speed,letters,su,toy,bunny] [--out DIR]
 """

@@ -208,3 +208,21 @@ def test_bad_options_name_the_field():
     behind = nj.VolumeGrid([-0.3, -0.3, 0.0], [0.3, 0.3, 0.5], (4, 4, 4))
     st = phasor_setup(scan, TIME, behind)
     assert st.propagation == "backprojection" and "reaches the wall plane" in st.reason
+
+
+def test_default_wavelength_follows_the_pitch_and_the_bins():
+    from nlosjax.baselines.phasor import default_wavelength
+
+    wall = np.asarray(nj.Scan.grid((0, 0), 0.64, (16, 16)))  # pitch 4 cm
+    lasers = np.asarray(nj.Scan.grid((0, 0), 0.64, (8, 8)))  # pitch 8 cm
+    lam, pitch, _ = default_wavelength(nj.Scan.confocal(wall))
+    assert pitch == pytest.approx(0.04) and lam == pytest.approx(0.16)
+    lam, _, _ = default_wavelength(nj.Scan.single_laser(np.zeros(3), wall))
+    assert lam == pytest.approx(0.08)
+    lam, pitch, _ = default_wavelength(nj.Scan.exhaustive(lasers, wall))
+    assert pitch == pytest.approx(0.08) and lam == pytest.approx(0.08)  # the coarser pitch
+    # too short for the bins: raised to what a 2 cm bin can carry, and the rule says so
+    lam, _, why = default_wavelength(nj.Scan.single_laser(np.zeros(3), wall),
+                                     nj.TimeAxis(0.0, 0.02, 100))
+    assert lam > 0.08 and "raised" in why
+    virtual_wave_band(nj.TimeAxis(0.0, 0.02, 100), lam)  # and the band fits

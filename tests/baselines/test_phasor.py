@@ -221,8 +221,8 @@ def test_default_wavelength_follows_the_pitch_and_the_bins():
     assert lam == pytest.approx(0.08)
     lam, pitch, _ = default_wavelength(nj.Scan.exhaustive(lasers, wall))
     assert pitch == pytest.approx(0.08) and lam == pytest.approx(0.08)  # the coarser pitch
-    # too short for the bins: raised to what a 2 cm bin can carry, and the rule says so
+    # too short for the bins: raised to what a 3 cm bin can carry, and the rule says so
     lam, _, why = default_wavelength(nj.Scan.single_laser(np.zeros(3), wall),
-                                     nj.TimeAxis(0.0, 0.02, 100))
-    assert lam > 0.08 and "raised" in why
-    virtual_wave_band(nj.TimeAxis(0.0, 0.02, 100), lam)  # and the band fits
+                                     nj.TimeAxis(0.0, 0.03, 100))
+    assert lam > 0.1 and "raised" in why
+    virtual_wave_band(nj.TimeAxis(0.0, 0.03, 100), lam)  # and the band fits

@@ -339,8 +339,8 @@ def default_wavelength(scan: Scan, time: TimeAxis | None = None,
     period is then two pitches), ``2·pitch`` for a single laser or arbitrary pairs,
     ``1·pitch`` for exhaustive scans of several lasers, whose sum over the lasers averages out
     what each sensor field aliases (measured on a simulated 8²×8² letter scene: MIP IoU 0.37
-    at one pitch, 0.33 at two, plain bp 0.35). Raised to the shortest wavelength the bins can carry when ``time``
-    is given.
+    at one pitch, 0.33 at two, plain bp 0.35). Raised to the shortest wavelength the bins can
+    carry when ``time`` is given.
     """
     pitch = _pitch_of(scan.sensor_points)
     n_l = int(scan.laser_points.shape[0]) if scan.kind != "confocal" else 0

@@ -42,7 +42,7 @@ _UNITS = {"": 1, "b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**12,
 
 #: methods with a memory model of their own; any other method is estimated as a backprojection
 MODELLED_METHODS = ("bp", "fbp", "gram-wiener", "gram-cg", "gram-fista", "gram-admm", "full-cg",
-                    "full-fista", "full-poisson", "lct", "fk")
+                    "full-fista", "full-poisson", "lct", "fk", "phasor")
 
 
 def parse_bytes(text, name: str = "memory size") -> int:
@@ -410,6 +410,36 @@ class _Model:
                    "fft"),
             _Array("volume resampled onto the grid (2)", 2 * p.volume(), "volume")])]
 
+    def _phasor(self, p, opt):
+        from .baselines.phasor import phasor_setup
+
+        o = {k: opt[k] for k in ("wavelength", "cycles", "propagation", "output") if k in opt}
+        try:
+            st = phasor_setup(self.scan, p.time, p.grid, **o)
+        except ValueError:  # the method refuses these options itself, naming them
+            return [("backprojection", _voxel_bp(p, p.volume(), 1))]
+        c = 2 * p.item  # complex
+        n_f = st.band.n_f
+        spectra = _Array(f"transient spectra ({n_f} frequencies of the virtual wave)",
+                         p.n_pairs * n_f * c, "data")
+        if st.propagation == "backprojection":
+            return [("phasor", [spectra, _Array("filtered transients (complex, 2 copies)",
+                                                2 * p.data() * 2, "data"),
+                                *_voxel_bp(p, 2 * p.volume(), 1, "complex backprojection")])]
+        P, Q = st.pad
+        plane = P * Q * c
+        n_l = 1 if st.lasers is None else len(st.lasers)
+        work = [_Array(f"wall spectra of {n_l} laser(s) x {n_f} frequencies on {P}x{Q}",
+                       n_l * n_f * plane, "fft"),
+                _Array("plane transfer functions and steps (tiled, 4)", 4 * n_f * plane, "fft"),
+                _Array(f"{len(st.depths)} planes on the padded wall (2)",
+                       2 * len(st.depths) * plane, "fft"),
+                _Array("volume on the lattice and resampled (2)", 2 * p.volume() * 2, "volume")]
+        if st.lasers is not None:
+            work.append(_Array(f"laser chunk of {st.laser_chunk} (3)",
+                               3 * st.laser_chunk * n_f * plane, "fft"))
+        return [("phasor", [spectra, *work])]
+
     def stages(self, p: _Problem, opt=None):
         """``[(stage, [arrays])]``, the transient (and the caller's copy) in every stage."""
         opt = self.opt if opt is None else opt
@@ -424,6 +454,8 @@ class _Model:
             out = self._full(p, opt)
         elif m in ("lct", "fk"):
             out = self._grid_method(p, opt)
+        elif m == "phasor":
+            out = self._phasor(p, opt)
         else:  # bp, and any method without a model of its own
             out = [("backprojection", _voxel_bp(p, p.volume(), int(opt.get("pair_chunk") or 1)))]
         extra = [_Array("transient (n_pairs, n_bins)", p.data(), "data")]

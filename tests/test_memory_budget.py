@@ -144,6 +144,29 @@ def test_the_estimate_bounds_xla_compiled_memory():
     assert est.peak_bytes >= xla.peak_bytes
 
 
+def test_the_phasor_estimate_bounds_xla_compiled_memory():
+    """Each of the phasor's paths (confocal and per-laser RSD, the complex backprojection)."""
+    import jax
+    import jax.numpy as jnp
+
+    from nlosjax.baselines.phasor import phasor_setup, run_backprojection, run_rsd
+
+    time = nj.TimeAxis(0.0, 0.01, 160)
+    grid = nj.VolumeGrid([-0.2, -0.2, 0.2], [0.2, 0.2, 0.5], (16, 16, 12))
+    pts = np.asarray(nj.Scan.grid((0, 0), 0.4, (16, 16)))
+    for scan, path in ((nj.Scan.confocal(pts), "rsd"), (nj.Scan.exhaustive(pts[:4], pts), "rsd"),
+                       (nj.Scan.pairs(pts, pts[::-1]), "backprojection")):
+        st = phasor_setup(scan, time, grid)
+        assert st.propagation == path
+        d = jnp.zeros((scan.n_pairs, time.n_bins), jnp.float32)
+        fn = (lambda d, st=st: run_rsd(st, d, 0.0)) if path == "rsd" else (
+            lambda d, st=st, scan=scan: run_backprojection(st, scan, time, d))
+        ma = jax.jit(fn).lower(d).compile().memory_analysis()
+        xla = ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes
+        est = M.memory_budget(scan, time, grid, "phasor", dtype=np.float32)
+        assert est.peak_bytes >= xla, (scan.kind, est.report(), xla)
+
+
 def _capture(tmp_path):
     from nlosjax.io import save
 

@@ -133,6 +133,12 @@ def test_irregular_points_plan_the_general_path_and_lattice_methods_refuse():
     for method in ("lct", "fk"):
         with pytest.raises(ValueError, match="scan"):
             plan(m, GRID, method)
+    # phasor fields take any scan: the filtered transients backprojected, and it says why
+    ph = plan(m, GRID, "phasor")
+    assert ph.info["phasor"]["propagation"] == "backprojection"
+    assert "no planar lattice" in ph.info["backprojection_reason"]
+    with pytest.raises(ValueError, match="sensor_points"):
+        plan(m, GRID, "phasor", propagation="rsd")
     with pytest.raises(ValueError, match="no regular lattice"):
         plan(m, GRID, "bp", backprojection="fast-confocal")
 

@@ -108,7 +108,7 @@ DEMO_OPTIONS = {
 # what the demo runs by default: the methods at about the cost of a backprojection (the
 # paper's P1/P2 solves by a Wiener or LSMR deconvolution, and the baselines), ~25 s in all on
 # 2 cores; methods="all" adds the iterative ones (priors, full least squares: ~100 s)
-DEFAULT_METHODS = ("bp", "fbp", "gram-wiener", "gram-cg", "lct", "fk")
+DEFAULT_METHODS = ("bp", "fbp", "gram-wiener", "gram-cg", "lct", "fk", "phasor")
 
 
 def _methods(names=None):

@@ -46,6 +46,18 @@ def _fk_vars():
     return {"meas": rng.random((3, 2, 20)), "tofgrid": 32.0 * rng.integers(0, 4, (3, 2))}
 
 
+def _pf_vars():
+    xs = np.linspace(-0.2, 0.2, 3)
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    pos = np.stack([X.ravel(), Y.ravel(), np.zeros(9)])  # (3, n_l) on the wall z = 0
+    rng = np.random.default_rng(3)
+    return {"dataset": {"data": rng.random((120, 1, 9)), "t": 120.0, "deltat": 0.01, "t0": 0.0,
+                        "laserPos": pos, "laserNorm": np.array([0.0, 0.0, 1.0]),
+                        "laserOrigin": np.array([0.3, 0.0, 0.05]),
+                        "cameraPos": np.array([0.05, 0.05, 0.0]),
+                        "cameraNormal": np.array([0.0, 0.0, 1.0])}}
+
+
 def _write_mat(path, variables, v73, write_mat73):
     if v73:
         write_mat73(path, variables)
@@ -94,6 +106,8 @@ def make_file(tmp_path, make_measurement, write_mat73):
             _write_mat(p, _lct_vars(), kind.endswith("v73"), write_mat73)
         elif kind == "fk":
             _write_mat(p, _fk_vars(), False, write_mat73)
+        elif kind == "phasor_mat":
+            _write_mat(p, _pf_vars(), False, write_mat73)
         elif kind in ("tal", "tal_foreign"):
             _write_tal(p, make_measurement, foreign=kind == "tal_foreign")
         elif kind == "znlos":
@@ -105,8 +119,8 @@ def make_file(tmp_path, make_measurement, write_mat73):
     return make
 
 
-KINDS = ("conv_nlos", "conv_nlos_v73", "lct", "lct_v73", "fk", "tal", "tal_foreign", "znlos",
-         "exr")
+KINDS = ("conv_nlos", "conv_nlos_v73", "lct", "lct_v73", "fk", "phasor_mat", "tal",
+         "tal_foreign", "znlos", "exr")
 
 
 def _same(a, b):
@@ -135,7 +149,8 @@ def _load_or_error(path, original):
 # -- detection ----------------------------------------------------------------------------------
 @pytest.mark.parametrize("kind, fmt", [("conv_nlos", "conv_nlos"), ("conv_nlos_v73", "conv_nlos"),
                                        ("lct", "stanford_lct"), ("lct_v73", "stanford_lct"),
-                                       ("fk", "stanford_fk"), ("tal", "tal"), ("znlos", "znlos"),
+                                       ("fk", "stanford_fk"), ("phasor_mat", "phasor_mat"),
+                                       ("tal", "tal"), ("znlos", "znlos"),
                                        ("exr", "exr")])
 def test_detects_by_content_not_extension(tmp_path, make_file, kind, fmt):
     p = make_file(kind)
@@ -217,10 +232,12 @@ MAT_FIELDS = {
                                "target_dist", "x", "y", "z", "obj_name"]),
     "lct": (None, ["rect_data", "width"]),
     "fk": (None, ["meas", "tofgrid"]),
+    "phasor_mat": ("dataset", ["data", "t", "deltat", "t0", "laserPos", "laserNorm",
+                               "laserOrigin", "cameraPos", "cameraNormal"]),
 }
 
 
-@pytest.mark.parametrize("kind", ["conv_nlos", "lct", "fk"])
+@pytest.mark.parametrize("kind", ["conv_nlos", "lct", "fk", "phasor_mat"])
 @pytest.mark.parametrize("v73", [False, True])
 @SETTINGS
 @given(data=st.data())
@@ -229,7 +246,8 @@ def test_mat_fields_dropped_or_retyped(tmp_path, make_file, write_mat73, kind, v
     name = data.draw(st.sampled_from(fields))
     how = data.draw(st.sampled_from(MUTATIONS))
     original = nj.load(make_file(kind))
-    variables = {"conv_nlos": _conv_nlos_vars, "lct": _lct_vars, "fk": _fk_vars}[kind]()
+    variables = {"conv_nlos": _conv_nlos_vars, "lct": _lct_vars, "fk": _fk_vars,
+                 "phasor_mat": _pf_vars}[kind]()
     target = variables[struct] if struct else variables
     if how == "drop":
         del target[name]

@@ -40,18 +40,23 @@ METHODS = [("bp", {}), ("fbp", {}), ("lct", {}), ("fk", {}), ("gram-wiener", {})
            ("gram-cg", {}), ("phasor", {})]
 
 
+def _timed_capture(rng, scan, t, grid, bp_repeat):
+    """A Poisson-noise capture of ``scan`` and the warm time of its voxel backprojection."""
+    m = nj.Measurement(scan, t, jnp.asarray(rng.poisson(1.0, (scan.n_pairs, t.n_bins)),
+                                            jnp.float32))
+    _, t_bp, _ = best_time(lambda: nj.backproject(m, grid, falloff=False, interp="linear"),
+                           repeat=bp_repeat)
+    return m, t_bp
+
+
 def case_speed(args):
     rng = np.random.default_rng(0)
     out = {}
     # confocal 64×64 → 64³
-    scan = nj.Scan.confocal(nj.Scan.grid((0, 0), 0.7, (64, 64)))
-    t = nj.TimeAxis(0.0, 0.008, 256)
     grid = nj.VolumeGrid([-0.35, -0.35, 0.2], [0.35, 0.35, 0.9], (64, 64, 64))
-    m = nj.Measurement(scan, t, jnp.asarray(rng.poisson(1.0, (4096, 256)), jnp.float32))
-    _, t_bp, _ = best_time(lambda: nj.backproject(m, grid, falloff=False, interp="linear"),
-                           repeat=2)
-    p_fk = nj.plan(m, grid, "fk")
-    p_ph = nj.plan(m, grid, "phasor")
+    m, t_bp = _timed_capture(rng, nj.Scan.confocal(nj.Scan.grid((0, 0), 0.7, (64, 64))),
+                             nj.TimeAxis(0.0, 0.008, 256), grid, 2)
+    p_fk, p_ph = nj.plan(m, grid, "fk"), nj.plan(m, grid, "phasor")
     _, t_fk, _ = best_time(p_fk, m)
     _, t_ph, _ = best_time(p_ph, m)
     out["confocal_64"] = {"bp_s": t_bp, "fk_s": t_fk, "phasor_s": t_ph,
@@ -61,12 +66,9 @@ def case_speed(args):
           f"({t_ph / t_bp:.2f}× bp, {t_ph / t_fk:.2f}× f-k)")
     # 5D 16²×16² → 32³
     pts = nj.Scan.grid((0, 0), 1.0, (16, 16))
-    scan = nj.Scan.exhaustive(pts, pts)
-    t = nj.TimeAxis(0.0, 0.02, 200)
     grid = nj.VolumeGrid([-0.5, -0.5, 0.2], [0.5, 0.5, 1.4], (32, 32, 32))
-    m = nj.Measurement(scan, t, jnp.asarray(rng.poisson(1.0, (65536, 200)), jnp.float32))
-    _, t_bp, _ = best_time(lambda: nj.backproject(m, grid, falloff=False, interp="linear"),
-                           repeat=1)
+    m, t_bp = _timed_capture(rng, nj.Scan.exhaustive(pts, pts), nj.TimeAxis(0.0, 0.02, 200),
+                             grid, 1)
     p_ph = nj.plan(m, grid, "phasor")
     _, t_ph, _ = best_time(p_ph, m, repeat=2)
     out["5d_16"] = {"bp_s": t_bp, "phasor_s": t_ph, "phasor_over_bp": t_ph / t_bp,

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from .geometry import Scan, TimeAxis, VolumeGrid
 
-__all__ = ["default_grid", "reachable_bins"]
+__all__ = ["default_grid", "reachable_bins", "find_wall_return", "WallReturn"]
 
 
 def _pair_half_separation(scan: Scan) -> np.ndarray:
@@ -87,3 +89,86 @@ def reachable_bins(scan: Scan, time: TimeAxis, grid: VolumeGrid) -> tuple[int, i
     stop = int(np.clip(np.ceil((pmax - t0) / w + 0.5) + 1, 0, time.n_bins))
     return start, max(stop, start)
 
+
+
+@dataclasses.dataclass(frozen=True)
+class WallReturn:
+    """The direct return of the relay wall found in a capture (:func:`find_wall_return`).
+
+    Attributes
+    ----------
+    found : bool
+    start : (n_pairs,) int array
+        Each pair's first bin after the return's tail (0 everywhere when none was found).
+    peak_m, end_m : float
+        Where the return peaks and where its tail ends, in metres of path beyond each pair's
+        direct path ``|l − s|``.
+    reason : str
+    """
+
+    found: bool
+    start: np.ndarray
+    peak_m: float
+    end_m: float
+    reason: str
+
+    def info(self) -> dict:
+        return {"found": self.found, "peak_m": self.peak_m, "end_m": self.end_m,
+                "excluded_bins_max": int(self.start.max()) if self.start.size else 0,
+                "reason": self.reason}
+
+
+def find_wall_return(scan: Scan, time: TimeAxis, data, *, search: float = 0.1,
+                     prominence: float = 10.0) -> WallReturn:
+    """Find the direct wall return (the first bounce, laser spot → sensor spot) and its tail.
+
+    Each pair's transient is read relative to its direct path ``|l − s|`` (0 for a confocal
+    pair) and the pairs are summed. The return is the peak of that profile within
+    ``±search`` (m of path; a time origin off by that much still finds it) when it is the
+    brightest sample of the whole profile and ``prominence`` times its median: the lit wall
+    outshines the hidden scene by orders of magnitude. Its tail ends at the first minimum of
+    the profile smoothed over 1 cm of path (the valley between the tail and the hidden scene);
+    every bin before that is excluded.
+
+    Parameters
+    ----------
+    scan, time : Scan, TimeAxis
+    data : (n_pairs, n_bins) array
+    search, prominence : float
+
+    Returns
+    -------
+    WallReturn
+    """
+    from scipy.ndimage import gaussian_filter1d
+
+    d = np.asarray(data, np.float64)
+    w, t0, n_t = float(time.bin_width), float(time.t0), int(time.n_bins)
+    direct = np.linalg.norm(np.asarray(scan.lasers, np.float64)
+                            - np.asarray(scan.sensors, np.float64), axis=-1)
+    lag = np.floor((direct - t0) / w).astype(int)  # the bin holding each direct path
+    none = np.zeros(len(d), int)
+    half = int(np.ceil(search / w))
+    rel = np.arange(-half, n_t)
+    idx = lag[:, None] + rel[None, :]
+    ok = (idx >= 0) & (idx < n_t)
+    prof = np.where(ok, np.take_along_axis(d, np.clip(idx, 0, n_t - 1), axis=1), 0.0).sum(0)
+    near = slice(0, 2 * half + 1)
+    k = int(np.argmax(prof[near]))
+    peak = float(prof[k])
+    med = float(np.median(prof[ok.any(0)])) if ok.any() else 0.0
+    if not (peak > 0 and peak >= prof.max() and peak >= prominence * med):
+        return WallReturn(False, none, float("nan"), float("nan"),
+                          f"no return within ±{search:g} m of the direct paths outshines the "
+                          f"rest of the transient ({prominence:g}× its median)")
+    sig = max(1.0, 0.01 / w)
+    smooth = gaussian_filter1d(prof, sig, mode="nearest")
+    # smoothing moves the peak of a sharp return by up to a few σ: descend from there
+    end = k + int(np.argmax(smooth[k:k + int(4 * sig) + 1]))
+    while end + 1 < len(smooth) and smooth[end + 1] < smooth[end]:
+        end += 1
+    start = np.clip(lag + rel[end], 0, n_t)
+    return WallReturn(True, start, float(rel[k] * w), float(rel[end] * w),
+                      f"the summed transient peaks {peak / max(med, 1e-30):.3g}× its median "
+                      f"{rel[k] * w:+.3g} m from the direct paths; its tail ends at the first "
+                      f"minimum, {rel[end] * w:.3g} m of path beyond them")

@@ -33,9 +33,10 @@ import time as _time
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .geometry import Scan, VolumeGrid
-from .grids import default_grid, reachable_bins
+from .grids import reachable_bins
 from .lattice import find_lattice
 from .measurement import Measurement
 from .operators import backproject_data
@@ -318,7 +319,8 @@ def _choose_backprojection(meas, grid, want, falloff, interp, cosines, lat):
 
 def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str | None = None,
          *, crop_time: bool = True, max_shape=(128, 128, 128), backprojection: str = "auto",
-         memory_limit=None, check_memory: bool = True, **options) -> Plan:
+         memory_limit=None, check_memory: bool = True, exclude_wall: bool = True,
+         **options) -> Plan:
     """Decide a reconstruction for this capture once; returns a :class:`Plan`.
 
     Parameters
@@ -332,6 +334,11 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
         A registered method; ``None`` picks :func:`default_method` (``gram-wiener``).
     crop_time : bool
         Keep only the bins some voxel can reach.
+    exclude_wall : bool
+        Find the relay wall's direct return on this capture
+        (:func:`nlosjax.grids.find_wall_return`) and zero it and its tail in every capture the
+        plan is applied to (the same bins); a derived grid starts where the tail ends.
+        ``info["wall_return"]`` says what was found.
     max_shape : tuple
         Upper bound on a derived grid's shape.
     memory_limit, check_memory
@@ -352,7 +359,12 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
     -------
     Plan
     """
-    from .reconstruction import check_memory_fits, check_method
+    from .reconstruction import (
+        check_memory_fits,
+        check_method,
+        derived_grid,
+        without_wall_return,
+    )
 
     t_start = _time.perf_counter()
     if not isinstance(measurement, Measurement):
@@ -377,9 +389,11 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
                              f"backprojection={backprojection!r}")
         backprojection = asked
     scan, time = measurement.scan, measurement.time
+    measurement, wall = without_wall_return(measurement, exclude_wall)
+    info["wall_return"] = None if wall is None else wall.info()
     derived = grid is None
     if derived:
-        grid = default_grid(scan, time, max_shape=max_shape)
+        grid = derived_grid(measurement, wall, max_shape)
     elif not isinstance(grid, VolumeGrid):
         raise ValueError(f"grid: expected a nlosjax.VolumeGrid or None, got {type(grid).__name__}")
     bins = reachable_bins(scan, time, grid) if crop_time else (0, time.n_bins)
@@ -399,7 +413,8 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
         def eager(m):
             from .reconstruction import reconstruct
 
-            return reconstruct(m, grid, method, crop_time=crop_time, **options).albedo
+            return reconstruct(m, grid, method, crop_time=crop_time, exclude_wall=exclude_wall,
+                               **options).albedo
 
         info.update(pure=False, time_plan_s=_time.perf_counter() - t_start)
         return Plan(method, grid, bins, n_bins, opts, info, eager=eager)
@@ -429,17 +444,24 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
             cfg = _plan_wiener(kind, bcfg, cropped, grid, opts, arrays, info, lambda_rule)
         else:
             cfg = _plan_gram_cg(kind, bcfg, cropped, grid, opts, arrays, info)
-    fn = _compile(method, cfg, start, stop)
+    keep = None
+    if wall is not None and wall.found:  # the same bins zeroed in every capture applied
+        keep = (np.arange(start, stop)[None, :] >= wall.start[:, None])
+        arrays["wall_keep"] = jnp.asarray(keep)
+    fn = _compile(method, cfg, start, stop, keep is not None)
     info.update(pure=True, options=dict(opts), time_plan_s=_time.perf_counter() - t_start)
     return Plan(method, grid, bins, n_bins, opts, info, fn=fn, arrays=arrays)
 
 
-def _compile(method, cfg, start, stop):
-    """The jitted apply: the bins the grid reaches, then the method (``cfg`` static)."""
+def _compile(method, cfg, start, stop, mask_wall=False):
+    """The jitted apply: the bins the grid reaches (the wall return zeroed), then the method
+    (``cfg`` static)."""
     impl = _APPLY[method]
 
     def run(arrays, data, t0, scan_arrays):
         d, t0c = _crop(data, t0, start, stop, arrays["bin_width"])
+        if mask_wall:
+            d = jnp.where(arrays["wall_keep"], d, jnp.zeros((), d.dtype))
         return impl(cfg, arrays, d, t0c, scan_arrays)
 
     return jax.jit(run)

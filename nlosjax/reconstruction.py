@@ -19,7 +19,7 @@ import numpy as np
 
 from .filters import FILTERS, apply_filter
 from .geometry import VolumeGrid
-from .grids import default_grid, reachable_bins
+from .grids import default_grid, find_wall_return, reachable_bins
 from .measurement import Measurement
 from .memory import device_memory_limit, memory_budget, parse_bytes
 from .operators import backproject
@@ -191,10 +191,41 @@ def check_memory_fits(measurement: Measurement, grid: VolumeGrid, bins, method: 
                          grid_derived=grid_derived).check().as_info()
 
 
+def without_wall_return(measurement: Measurement, exclude_wall: bool = True):
+    """``(measurement, wall)``: the capture with its direct wall return and tail zeroed
+    (:func:`nlosjax.grids.find_wall_return`) when one is found, and what was found (``None``
+    with ``exclude_wall=False``)."""
+    if not isinstance(exclude_wall, bool):
+        raise ValueError(f"exclude_wall: expected True or False, got {exclude_wall!r}")
+    if not exclude_wall:
+        return measurement, None
+    wall = find_wall_return(measurement.scan, measurement.time, measurement.data)
+    if not wall.found:
+        return measurement, wall
+    keep = np.arange(measurement.time.n_bins)[None, :] >= wall.start[:, None]
+    d = measurement.data
+    # numpy stays numpy (its dtype as given); a device array stays on its devices
+    data = (np.where(keep, d, np.zeros((), d.dtype)) if isinstance(d, np.ndarray)
+            else jax.numpy.where(keep, d, jax.numpy.zeros((), d.dtype)))
+    return measurement.with_data(data, wall_return=f"zeroed {wall.reason}"), wall
+
+
+def derived_grid(measurement: Measurement, wall, max_shape):
+    """The grid of :func:`nlosjax.default_grid`, from the bins after the wall return's tail
+    when one was excluded (nothing is left to see closer to the wall)."""
+    time = measurement.time
+    if wall is not None and wall.found:
+        first = int(wall.start.min())
+        if first < time.n_bins:
+            time = time.crop(first, time.n_bins)
+    return default_grid(measurement.scan, time, max_shape=max_shape)
+
+
 def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
                 method: str | None = None,
                 *, crop_time: bool = True, max_shape=(128, 128, 128), memory_limit=None,
-                check_memory: bool = True, **options) -> Reconstruction:
+                check_memory: bool = True, exclude_wall: bool = True,
+                **options) -> Reconstruction:
     """Reconstruct an albedo volume from a measurement.
 
     Parameters
@@ -209,6 +240,10 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
         (``"gram-wiener"``); ``info["method_reason"]`` says why.
     crop_time : bool
         Drop the time bins that no voxel of the grid can reach before reconstructing.
+    exclude_wall : bool
+        Find the relay wall's direct return and zero it and its tail
+        (:func:`nlosjax.grids.find_wall_return`; ``info["wall_return"]`` says what was found);
+        a derived grid then starts where the tail ends.
     max_shape : tuple
         Upper bound on the derived grid's shape.
     memory_limit : int or str, optional
@@ -257,9 +292,10 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
         memory_limit = parse_bytes(memory_limit, "memory_limit")
     timer = _Timer()
     t_start = _time.perf_counter()
+    measurement, wall = without_wall_return(measurement, exclude_wall)
     derived = grid is None
     if derived:
-        grid = default_grid(measurement.scan, measurement.time, max_shape=max_shape)
+        grid = derived_grid(measurement, wall, max_shape)
     elif not isinstance(grid, VolumeGrid):
         raise ValueError(f"grid: expected a nlosjax.VolumeGrid or None, got {type(grid).__name__}")
     bins = (0, measurement.time.n_bins)
@@ -275,7 +311,8 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
         measurement = measurement.crop_time(*bins)
     albedo, info = fn(measurement, grid, timer=timer, **options)
     info = {"method": method, "method_reason": reason, "grid_derived": derived,
-            "time_bins": bins, **info,
+            "time_bins": bins, "wall_return": wall.info() if wall is not None else None,
+            **info,
             **({} if memory is None else {"memory": memory}),
             **timer.times, "time_total_s": _time.perf_counter() - t_start}
     return Reconstruction(albedo=albedo, grid=grid, info=info)

@@ -91,6 +91,17 @@ def reachable_bins(scan: Scan, time: TimeAxis, grid: VolumeGrid) -> tuple[int, i
 
 
 
+def _direct_paths(scan: Scan) -> np.ndarray:
+    """``|l − s|`` of every pair (m); factored for exhaustive scans."""
+    s = np.asarray(scan.sensor_points, np.float64)
+    if scan.kind == "confocal":
+        return np.zeros(len(s))
+    l = np.asarray(scan.laser_points, np.float64)
+    if scan.kind == "exhaustive":
+        return np.linalg.norm(l[:, None, :] - s[None, :, :], axis=-1).ravel()
+    return np.linalg.norm(l - s, axis=-1)
+
+
 @dataclasses.dataclass(frozen=True)
 class WallReturn:
     """The direct return of the relay wall found in a capture (:func:`find_wall_return`).
@@ -140,23 +151,31 @@ def find_wall_return(scan: Scan, time: TimeAxis, data, *, search: float = 0.1,
     -------
     WallReturn
     """
+    from scipy import sparse
     from scipy.ndimage import gaussian_filter1d
 
-    d = np.asarray(data, np.float64)
+    d = np.asarray(data)
     w, t0, n_t = float(time.bin_width), float(time.t0), int(time.n_bins)
-    direct = np.linalg.norm(np.asarray(scan.lasers, np.float64)
-                            - np.asarray(scan.sensors, np.float64), axis=-1)
-    lag = np.floor((direct - t0) / w).astype(int)  # the bin holding each direct path
+    lag = np.floor((_direct_paths(scan) - t0) / w).astype(int)  # the bin of each direct path
     none = np.zeros(len(d), int)
     half = int(np.ceil(search / w))
+    # sum the pairs that share a lag (one sparse product), then lay each sum at its lag
+    lags, inv = np.unique(lag, return_inverse=True)
+    group = sparse.csr_matrix((np.ones(len(d)), (inv, np.arange(len(d)))),
+                              shape=(len(lags), len(d)))
+    sums = np.asarray(group.astype(d.dtype) @ d, np.float64)  # float32 sums: ample here
     rel = np.arange(-half, n_t)
-    idx = lag[:, None] + rel[None, :]
-    ok = (idx >= 0) & (idx < n_t)
-    prof = np.where(ok, np.take_along_axis(d, np.clip(idx, 0, n_t - 1), axis=1), 0.0).sum(0)
+    prof = np.zeros(len(rel))
+    seen = np.zeros(len(rel), bool)
+    for L, row in zip(lags, sums, strict=True):
+        lo, hi = max(0, -half + L), min(n_t, n_t + L)  # bins k = L + r inside the window
+        if hi > lo:
+            prof[lo - L + half:hi - L + half] += row[lo:hi]
+            seen[lo - L + half:hi - L + half] = True
     near = slice(0, 2 * half + 1)
     k = int(np.argmax(prof[near]))
     peak = float(prof[k])
-    med = float(np.median(prof[ok.any(0)])) if ok.any() else 0.0
+    med = float(np.median(prof[seen])) if seen.any() else 0.0
     if not (peak > 0 and peak >= prof.max() and peak >= prominence * med):
         return WallReturn(False, none, float("nan"), float("nan"),
                           f"no return within ±{search:g} m of the direct paths outshines the "

@@ -392,8 +392,9 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
     measurement, wall = without_wall_return(measurement, exclude_wall)
     info["wall_return"] = None if wall is None else wall.info()
     derived = grid is None
+    info["grid_reason"] = "asked for"
     if derived:
-        grid = derived_grid(measurement, wall, max_shape)
+        grid, info["grid_reason"] = derived_grid(measurement, wall, max_shape)
     elif not isinstance(grid, VolumeGrid):
         raise ValueError(f"grid: expected a nlosjax.VolumeGrid or None, got {type(grid).__name__}")
     bins = reachable_bins(scan, time, grid) if crop_time else (0, time.n_bins)

@@ -210,15 +210,20 @@ def without_wall_return(measurement: Measurement, exclude_wall: bool = True):
     return measurement.with_data(data, wall_return=f"zeroed {wall.reason}"), wall
 
 
-def derived_grid(measurement: Measurement, wall, max_shape):
-    """The grid of :func:`nlosjax.default_grid`, from the bins after the wall return's tail
-    when one was excluded (nothing is left to see closer to the wall)."""
+def derived_grid(measurement: Measurement, wall, max_shape) -> tuple[VolumeGrid, str]:
+    """``(grid, why)``: the grid of a capture that comes without one —
+    :func:`nlosjax.default_grid` (the scan's footprint; the depths the time window reaches),
+    from the bins after the wall return's tail when one was excluded (nothing is left to see
+    closer to the wall)."""
     time = measurement.time
+    why = ("the scan's footprint laterally, in depth what the time window reaches (voxels of "
+           f"half a bin, at most {tuple(max_shape)})")
     if wall is not None and wall.found:
         first = int(wall.start.min())
         if first < time.n_bins:
             time = time.crop(first, time.n_bins)
-    return default_grid(measurement.scan, time, max_shape=max_shape)
+            why += ", from the end of the wall return's tail"
+    return default_grid(measurement.scan, time, max_shape=max_shape), why
 
 
 def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
@@ -294,8 +299,9 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
     t_start = _time.perf_counter()
     measurement, wall = without_wall_return(measurement, exclude_wall)
     derived = grid is None
+    grid_reason = "asked for"
     if derived:
-        grid = derived_grid(measurement, wall, max_shape)
+        grid, grid_reason = derived_grid(measurement, wall, max_shape)
     elif not isinstance(grid, VolumeGrid):
         raise ValueError(f"grid: expected a nlosjax.VolumeGrid or None, got {type(grid).__name__}")
     bins = (0, measurement.time.n_bins)
@@ -311,7 +317,8 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
         measurement = measurement.crop_time(*bins)
     albedo, info = fn(measurement, grid, timer=timer, **options)
     info = {"method": method, "method_reason": reason, "grid_derived": derived,
-            "time_bins": bins, "wall_return": wall.info() if wall is not None else None,
+            "grid_reason": grid_reason, "time_bins": bins,
+            "wall_return": wall.info() if wall is not None else None,
             **info,
             **({} if memory is None else {"memory": memory}),
             **timer.times, "time_total_s": _time.perf_counter() - t_start}

@@ -634,8 +634,9 @@ class Grid:
     kind: Literal["default", "box", "auto", "file"] = _doc(
         "default: the box lo/hi when given, else for a simulation the scanned square x depths "
         "[0.2, 0.6] m and for a capture the grid the file suggests (conv_nlos: the paper's) or "
-        "auto | box: lo/hi | auto: nlosjax.default_grid (what the time window reaches) | file: "
-        "the file's own grid", default="default")
+        "auto | box: lo/hi | auto: what nlosjax.reconstruct derives (the scan's footprint, the "
+        "depths the time window reaches after the wall return) | file: the file's own grid",
+        default="default")
     lo: tuple[float, float, float] | None = _doc("box corner nearest the origin (m)",
                                                  default=None)
     hi: tuple[float, float, float] | None = _doc("opposite box corner (m)", default=None)

@@ -561,12 +561,10 @@ def _rsd_lasers(st: PhasorSetup, X):
     n_chunks = -(-n_l // c)
     F = jnp.fft.fft2(jnp.moveaxis(X, -1, 1), s=pad)  # (n_l, n_f, P, Q)
     lasers = jnp.asarray(st.lasers, st.dt)
-    valid = jnp.ones(n_l, st.dt)
-    if n_chunks * c != n_l:  # pad to whole chunks with silent lasers
+    if n_chunks * c != n_l:  # pad to whole chunks with silent lasers (zero fields)
         extra = n_chunks * c - n_l
         F = jnp.concatenate([F, jnp.zeros((extra,) + F.shape[1:], F.dtype)])
         lasers = jnp.concatenate([lasers, jnp.repeat(lasers[-1:], extra, axis=0)])
-        valid = jnp.concatenate([valid, jnp.zeros(extra, st.dt)])
     F = F.reshape((n_chunks, c) + F.shape[1:])
     lasers = lasers.reshape(n_chunks, c, 3)
     fx, fy = _freq_axes(n, pad, pitch, st.dt)
@@ -593,7 +591,6 @@ def _rsd_lasers(st: PhasorSetup, X):
         acc, _ = jax.lax.scan(chunk, acc0, (F, lasers))
         return acc * z
 
-    del valid  # padded lasers carry zero fields
     u = jax.lax.map(plane, jnp.asarray(st.depths, st.dt))
     return jnp.moveaxis(u, 0, -1)
 

@@ -72,11 +72,12 @@ def _lattice_is_fixed(points):
 @_lattice_is_fixed.defjvp
 def _lattice_is_fixed_jvp(primals, tangents):
     raise ValueError(
-        "scan points: this plan's path (fast confocal backprojection, LCT or f-k) resamples "
-        "the lattice fixed when planning and has no derivative with respect to the scan "
-        "points; differentiate with respect to the data and t0 only (Plan.apply(data, t0, "
-        "scan) with jax.grad(..., argnums=(0, 1))), or plan with backprojection='voxel' for "
-        "the exact per-point derivative")
+        "scan points: this plan's path (fast confocal backprojection, LCT, f-k or the phasor "
+        "RSD) resamples the lattice fixed when planning and has no derivative with respect to "
+        "the scan points; differentiate with respect to the data and t0 only "
+        "(Plan.apply(data, t0, scan) with jax.grad(..., argnums=(0, 1))), or plan with "
+        "backprojection='voxel' (phasor: propagation='backprojection') for the exact "
+        "per-point derivative")
 
 
 def _guard_points(arrays):
@@ -93,12 +94,23 @@ def _crop(data, t0, start, stop, w):
     return data[:, start:stop], t0 + start * w
 
 
+def _time_at(time, t0, arrays):
+    """The planned time axis with this capture's (traced) time origin."""
+    return eqx.tree_at(lambda t: (t.t0, t.bin_width), time,
+                       (jnp.asarray(t0, time.t0.dtype), arrays["bin_width"]))
+
+
+def _template(scan: Scan) -> Scan:
+    """The scan's structure only: another file's ``grid_shape`` hint must not change the
+    compiled program."""
+    return Scan(scan.kind, scan.laser_points, scan.sensor_points, scan.laser_normals,
+                scan.sensor_normals, None)
+
+
 def _voxel_bp(cfg, arrays, data, t0, scan_arrays):
     template, time, grid, opts = cfg
     scan = _with_arrays(template, scan_arrays)
-    tm = eqx.tree_at(lambda t: (t.t0, t.bin_width), time,
-                     (jnp.asarray(t0, time.t0.dtype), arrays["bin_width"]))
-    return backproject_data(scan, tm, data, grid, **opts)
+    return backproject_data(scan, _time_at(time, t0, arrays), data, grid, **opts)
 
 
 def _fast_bp(cfg, arrays, data, t0, scan_arrays):
@@ -192,9 +204,7 @@ def _apply_phasor(cfg, arrays, data, t0, scan_arrays):
         _guard_points(scan_arrays)  # the sensor lattice (and the FFT sizes) are the plan's
         return run_rsd(st, data, t0)
     scan = _with_arrays(template, scan_arrays)
-    tm = eqx.tree_at(lambda t: (t.t0, t.bin_width), time,
-                     (jnp.asarray(t0, time.t0.dtype), arrays["bin_width"]))
-    return run_backprojection(st, scan, tm, data)
+    return run_backprojection(st, scan, _time_at(time, t0, arrays), data)
 
 
 _APPLY = {"bp": _apply_bp, "fbp": _apply_fbp, "gram-wiener": _apply_wiener,
@@ -476,11 +486,7 @@ def _plan_backprojection(kind, meas, grid, opts, arrays, dt):
         arrays["fbp"] = fast_backprojector(meas.scan, meas.time, grid, falloff=False,
                                            interp=interp, dtype=dt)
         return ()
-    # the template keeps the scan's structure only: another file's grid_shape hint must not
-    # change the compiled program
-    scan = meas.scan
-    template = Scan(scan.kind, scan.laser_points, scan.sensor_points, scan.laser_normals,
-                    scan.sensor_normals, None)
+    template = _template(meas.scan)
     bopts = dict(falloff=bool(opts.get("falloff", False)), interp=interp,
                  cosines=bool(opts.get("cosines", False)), pair_chunk=opts.get("pair_chunk"))
     return (template, meas.time, grid, bopts)
@@ -565,10 +571,7 @@ def _plan_phasor(meas, grid, opts, info):
                 backprojection_reason=pinfo["propagation_reason"], phasor=pinfo)
     if "fft_shape" in pinfo:
         info["fft_shape"] = pinfo["fft_shape"]
-    scan = meas.scan
-    template = Scan(scan.kind, scan.laser_points, scan.sensor_points, scan.laser_normals,
-                    scan.sensor_normals, None)
-    return (st, template, meas.time)
+    return (st, _template(meas.scan), meas.time)
 
 
 def _plan_lattice_method(method, meas, grid, opts, arrays, info):

@@ -28,7 +28,8 @@ def test_backprojection_accumulates_65536_pairs_to_sqrt_n_eps():
     ``a_p·w_p(x)`` to a voxel whatever bin its path falls in, so the float32 paths'
     quantisation drops out and what is measured is the accumulation (``interp="nearest"``;
     "linear" adds the same terms with two gathers instead of one). Each voxel
-    sums its own terms, so the float64 reference is computed on the first 4 x-rows only.
+    sums its own terms, so both are computed on the first 4 x-rows only (the float32 rows are
+    bitwise those of the whole 32³ grid: the same sequence of roundings per voxel, checked).
 
     Bound. A voxel sums n = 65 536 positive terms one pair after the other (``lax.scan`` over
     pairs, one pair per step). Step k rounds the partial sum S_k by a relative δ_k, |δ_k| ≤
@@ -47,15 +48,15 @@ def test_backprojection_accumulates_65536_pairs_to_sqrt_n_eps():
     rng = np.random.default_rng(0)
     a = rng.random(n)
     y = np.repeat(a[:, None], 192, axis=1)
-    scan, time, grid = _geometry()
+    scan, time, grid = _geometry(rows=4)
     v32 = nj.backproject_data(scan, time, y.astype(np.float32), grid, interp="nearest")
-    assert v32.dtype == np.float32 and v32.shape == (32, 32, 32)  # float32, the default
+    assert v32.dtype == np.float32 and v32.shape == (4, 32, 32)  # float32, the default
     with jax.enable_x64(True):  # the reference: the same computation in float64
         scan64, time64, grid64 = _geometry(rows=4)
         v64 = nj.backproject_data(scan64, time64, y, grid64, interp="nearest")
         assert v64.dtype == np.float64
         v64 = np.asarray(v64)
-    v32 = np.asarray(v32, np.float64)[:4]
+    v32 = np.asarray(v32, np.float64)
     assert np.all(v64 > 0)
     rel_l2 = np.linalg.norm(v32 - v64) / np.linalg.norm(v64)
     worst = np.max(np.abs(v32 - v64) / v64)

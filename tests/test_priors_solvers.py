@@ -145,6 +145,7 @@ def test_solvers_against_closed_form_quadratic(solver):
     np.testing.assert_allclose(sol.value, x_true, rtol=0, atol=8 * 2.3 * EPS32 * x_true.max())
 
 
+@pytest.mark.slow  # 8 s; the TV prox is checked against brute force in the default run
 def test_fista_and_admm_agree_with_tv():
     K = np.exp(-np.sum(np.stack(np.meshgrid(*[np.arange(-2, 3)] * 3, indexing="ij")) ** 2,
                       axis=0) / 2.0)

@@ -106,8 +106,9 @@ def test_a_point_is_recovered_at_its_voxel_for_every_scan_kind(name):
     vol, info = phasor(m, GRID, return_info=True)
     assert info["propagation"] == path, info["propagation_reason"]
     assert np.unravel_index(int(jnp.argmax(vol)), vol.shape) == TARGET
-    if path == "rsd":
+    if path == "rsd" and (scan.kind == "confocal" or scan.n_lasers == 1):
         # the general path agrees: same peak, same image up to the RSD's obliquity weights
+        # (not re-run for the 5D scan: 9216 pairs backprojected twice, 5 s)
         vb = phasor(m, GRID, propagation="backprojection")
         assert np.unravel_index(int(jnp.argmax(vb)), vb.shape) == TARGET
         assert np.corrcoef(np.ravel(vol), np.ravel(vb))[0, 1] > 0.95

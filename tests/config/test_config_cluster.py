@@ -304,6 +304,7 @@ def _remove_broken_attempt() -> None:
     batch._attempt = getattr(batch._attempt, "real", batch._attempt)
 
 
+@pytest.mark.slow  # 11 s of retries on a local Dask cluster
 def test_an_error_outside_the_run_is_retried_then_recorded(tmp_path, client):
     cfg = write(tmp_path, TINY + "methods: [{method: bp, sweep: {falloff: [false, true]}}]\n",
                 "tiny.yaml")

@@ -91,17 +91,6 @@ def reachable_bins(scan: Scan, time: TimeAxis, grid: VolumeGrid) -> tuple[int, i
 
 
 
-def _direct_paths(scan: Scan) -> np.ndarray:
-    """``|l − s|`` of every pair (m); factored for exhaustive scans."""
-    s = np.asarray(scan.sensor_points, np.float64)
-    if scan.kind == "confocal":
-        return np.zeros(len(s))
-    l = np.asarray(scan.laser_points, np.float64)
-    if scan.kind == "exhaustive":
-        return np.linalg.norm(l[:, None, :] - s[None, :, :], axis=-1).ravel()
-    return np.linalg.norm(l - s, axis=-1)
-
-
 @dataclasses.dataclass(frozen=True)
 class WallReturn:
     """The direct return of the relay wall found in a capture (:func:`find_wall_return`).
@@ -155,8 +144,11 @@ def find_wall_return(scan: Scan, time: TimeAxis, data, *, search: float = 0.1,
     from scipy.ndimage import gaussian_filter1d
 
     d = np.asarray(data)
+    if not np.issubdtype(d.dtype, np.floating):  # counts: the sums below must not overflow
+        d = d.astype(np.float64)
     w, t0, n_t = float(time.bin_width), float(time.t0), int(time.n_bins)
-    lag = np.floor((_direct_paths(scan) - t0) / w).astype(int)  # the bin of each direct path
+    direct = 2 * _pair_half_separation(scan)  # |l − s| of every pair
+    lag = np.floor((direct - t0) / w).astype(int)  # the bin of each direct path
     none = np.zeros(len(d), int)
     half = int(np.ceil(search / w))
     # sum the pairs that share a lag (one sparse product), then lay each sum at its lag

@@ -208,7 +208,7 @@ def _transfer(nu, fx, fy, z, pad, pitch):
     return jnp.where(keep, jax.lax.complex(jnp.cos(phase), jnp.sin(phase)), 0.0)
 
 
-def _freq_axes(n, pad, pitch, dt):
+def _freq_axes(pad, pitch, dt):
     return (jnp.asarray(np.fft.fftfreq(pad[0], pitch[0]), dt),
             jnp.asarray(np.fft.fftfreq(pad[1], pitch[1]), dt))
 
@@ -240,7 +240,7 @@ def rsd_propagate(field, pitch, wavelength, z):
     pad = (2 * n[0], 2 * n[1])
     cdt = jnp.complex128 if field.dtype in (jnp.float64, jnp.complex128) else jnp.complex64
     rdt = jnp.float64 if cdt == jnp.complex128 else jnp.float32
-    fx, fy = _freq_axes(n, pad, pitch, rdt)
+    fx, fy = _freq_axes(pad, pitch, rdt)
     H = _transfer(jnp.asarray([1.0 / float(wavelength)], rdt), fx, fy, jnp.asarray(z, rdt),
                   pad, pitch)[0]
     F = jnp.fft.fft2(field.astype(cdt), s=pad)
@@ -460,8 +460,8 @@ def _plane_constants(st: PhasorSetup):
     """``(T0, S, cut)``, each ``(n_f, P·Q)``: the transfer function of the first plane, the
     one-plane step ``e^{2πiΔz·f_z}``, and the number of planes each wave is kept for
     (Matsushima's limit shrinks with depth, so a wave once cut stays cut)."""
-    n, pad, pitch = st.lat.shape, st.pad, st.lat.pitch
-    fx, fy = _freq_axes(n, pad, pitch, st.dt)
+    pad, pitch = st.pad, st.lat.pitch
+    fx, fy = _freq_axes(pad, pitch, st.dt)
     nu = jnp.asarray(st.nu, st.dt)
     z = np.asarray(st.depths, np.float64)
     dz = float(z[1] - z[0]) if len(z) > 1 else 1.0
@@ -567,7 +567,7 @@ def _rsd_lasers(st: PhasorSetup, X):
         lasers = jnp.concatenate([lasers, jnp.repeat(lasers[-1:], extra, axis=0)])
     F = F.reshape((n_chunks, c) + F.shape[1:])
     lasers = lasers.reshape(n_chunks, c, 3)
-    fx, fy = _freq_axes(n, pad, pitch, st.dt)
+    fx, fy = _freq_axes(pad, pitch, st.dt)
     nu = jnp.asarray(st.nu, st.dt)
     xs = jnp.asarray(st.lat.origin[0] + st.lat.pitch[0] * np.arange(n[0]), st.dt)
     ys = jnp.asarray(st.lat.origin[1] + st.lat.pitch[1] * np.arange(n[1]), st.dt)

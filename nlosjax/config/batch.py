@@ -342,7 +342,8 @@ def _file_sha256(path: Path) -> str | None:
 def _make_grid(run: S.Run, meas):
     from .. import io
     from ..geometry import VolumeGrid
-    from ..reconstruction import derived_grid, without_wall_return
+    from ..grids import find_wall_return
+    from ..reconstruction import derived_grid
 
     g = run.config.grid
     sim = run.config.data.simulate
@@ -355,8 +356,9 @@ def _make_grid(run: S.Run, meas):
         if grid is None and g.kind == "file":
             raise ValueError("grid.kind: file: the capture suggests no grid (only conv_nlos files "
                              "carry one); use kind auto or box")
-    if grid is None:  # what reconstruct derives (the wall return excluded as it does)
-        grid, _ = derived_grid(*without_wall_return(meas), tuple(g.max_shape))
+    if grid is None:  # what reconstruct derives (after the wall return, as it excludes it)
+        wall = find_wall_return(meas.scan, meas.time, meas.data)
+        grid, _ = derived_grid(meas, wall, tuple(g.max_shape))
     if g.shape is not None and tuple(g.shape) != tuple(grid.shape):
         grid = VolumeGrid(grid.lo, grid.hi, tuple(g.shape))
     return grid

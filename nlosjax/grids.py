@@ -8,7 +8,8 @@ import numpy as np
 
 from .geometry import Scan, TimeAxis, VolumeGrid
 
-__all__ = ["default_grid", "reachable_bins", "find_wall_return", "WallReturn"]
+__all__ = ["default_grid", "reachable_bins", "choose_time_binning", "binned_axis", "bin_data",
+           "find_wall_return", "WallReturn"]
 
 
 def _pair_half_separation(scan: Scan) -> np.ndarray:
@@ -89,6 +90,79 @@ def reachable_bins(scan: Scan, time: TimeAxis, grid: VolumeGrid) -> tuple[int, i
     stop = int(np.clip(np.ceil((pmax - t0) / w + 0.5) + 1, 0, time.n_bins))
     return start, max(stop, start)
 
+
+
+def choose_time_binning(time: TimeAxis, grid: VolumeGrid, binning=1) -> tuple[int, str]:
+    """``(factor, why)``: how many consecutive time bins to sum before reconstructing onto
+    ``grid``.
+
+    ``1`` (the default of :func:`nlosjax.reconstruct` and :func:`nlosjax.plan`): the bins as
+    measured. ``"grid"``: ``floor(2 h_min / w)`` bins (``h_min`` the smallest voxel edge), so
+    that one bin spans the path of one voxel step — the bins :func:`default_grid` gives its
+    voxels (``h = w/2``). Every path-domain step (the backprojection's time ladder, the
+    kernel's PSFs, LCT's and f-k's resampling) then shrinks by that factor: on the raw
+    Stanford SU capture (2048 bins of 1.2 mm) into its derived 128³ grid, 9 bins, and
+    ``gram-wiener`` went from 157 s to 36 s with the same MIP to the eye. It is not the
+    default because the sub-voxel timing is information: on simulated confocal captures
+    (32² scan, 2 mm bins, 32³ grid of 9.4 mm voxels, Gaussian jitter of 4 and 7.5 mm of path)
+    summing 4 bins lowered gram-wiener's MIP IoU by 0.03–0.04 and raised the bunny's depth
+    RMSE from 20 to 30–34 mm, and summing 2 bins cost 0.01 IoU. An integer is used as given.
+
+    Parameters
+    ----------
+    time : TimeAxis
+    grid : VolumeGrid
+    binning : int or "grid"
+
+    Returns
+    -------
+    (int, str)
+    """
+    w = float(time.bin_width)
+    if isinstance(binning, str):
+        if binning != "grid":
+            raise ValueError(f"time_binning: expected a positive integer or 'grid', got "
+                             f"{binning!r}")
+        h = float(np.min(np.asarray(grid.voxel_size, np.float64)))
+        step = 2.0 * h
+        # a hair of slack: 2 h from a float32 grid may fall just short of k·w
+        f = min(max(1, int(np.floor(step / w * (1 + 1e-6)))), time.n_bins)
+        if f == 1:
+            return 1, (f"time_binning='grid': bins kept, one bin ({w * 1e3:.4g} mm of path) "
+                       f"is no finer than the path of one voxel step ({step * 1e3:.4g} mm)")
+        return f, (f"time_binning='grid': {f} bins summed, one voxel step ({h * 1e3:.4g} mm) "
+                   f"changes a path by up to {step * 1e3:.4g} mm = {step / w:.3g} bins of "
+                   f"{w * 1e3:.4g} mm")
+    if isinstance(binning, bool) or not isinstance(binning, (int, np.integer)) or binning < 1:
+        raise ValueError(f"time_binning: expected a positive integer or 'grid', got "
+                         f"{binning!r}")
+    f = min(int(binning), time.n_bins)
+    return f, ("the bins as measured" if f == 1 else f"{f} bins summed (asked for)")
+
+
+def binned_axis(time: TimeAxis, factor: int) -> TimeAxis:
+    """The time axis after :func:`bin_data` by ``factor`` (same ``t0``; the last, partial
+    group counts as a whole bin)."""
+    if factor == 1:
+        return time
+    return TimeAxis(time.t0, time.bin_width * factor, -(-time.n_bins // factor))
+
+
+def bin_data(data, factor: int):
+    """Sum groups of ``factor`` consecutive bins of ``(n_pairs, n_bins)`` transients.
+
+    Works on numpy and JAX arrays alike (jit, grad, vmap over leading axes): a trailing partial
+    group is zero-padded, so no photon is dropped (:func:`binned_axis` is the matching axis).
+    """
+    if factor == 1:
+        return data
+    xp = np if isinstance(data, np.ndarray) else __import__("jax").numpy
+    n = data.shape[-1]
+    pad = (-n) % factor
+    if pad:
+        widths = [(0, 0)] * (data.ndim - 1) + [(0, pad)]
+        data = xp.pad(data, widths)
+    return data.reshape(data.shape[:-1] + ((n + pad) // factor, factor)).sum(-1)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .geometry import Scan, VolumeGrid
-from .grids import reachable_bins
+from .grids import bin_data, reachable_bins
 from .lattice import find_lattice
 from .measurement import Measurement
 from .operators import backproject_data
@@ -330,7 +330,7 @@ def _choose_backprojection(meas, grid, want, falloff, interp, cosines, lat):
 def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str | None = None,
          *, crop_time: bool = True, max_shape=(128, 128, 128), backprojection: str = "auto",
          memory_limit=None, check_memory: bool = True, exclude_wall: bool = True,
-         **options) -> Plan:
+         time_binning=1, **options) -> Plan:
     """Decide a reconstruction for this capture once; returns a :class:`Plan`.
 
     Parameters
@@ -349,6 +349,9 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
         (:func:`nlosjax.grids.find_wall_return`) and zero it and its tail in every capture the
         plan is applied to (the same bins); a derived grid starts where the tail ends.
         ``info["wall_return"]`` says what was found.
+    time_binning : int or "grid"
+        As for :func:`nlosjax.reconstruct` (default 1: the bins as measured); the apply
+        sums the bins after its crop. ``info["time_binning"]`` says what was done.
     max_shape : tuple
         Upper bound on a derived grid's shape.
     memory_limit, check_memory
@@ -370,9 +373,11 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
     Plan
     """
     from .reconstruction import (
+        aligned_bins,
         check_memory_fits,
         check_method,
         derived_grid,
+        with_time_binning,
         without_wall_return,
     )
 
@@ -410,6 +415,7 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
     bins = reachable_bins(scan, time, grid) if crop_time else (0, time.n_bins)
     if bins[1] <= bins[0]:
         raise ValueError("grid: no time bin of the measurement reaches this grid")
+    bins = aligned_bins(bins, time, grid, time_binning)
     if not isinstance(check_memory, bool):
         raise ValueError(f"check_memory: expected True or False, got {check_memory!r}")
     if check_memory:
@@ -425,14 +431,18 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
             from .reconstruction import reconstruct
 
             return reconstruct(m, grid, method, crop_time=crop_time, exclude_wall=exclude_wall,
-                               **options).albedo
+                               time_binning=time_binning, **options).albedo
 
         info.update(pure=False, time_plan_s=_time.perf_counter() - t_start)
         return Plan(method, grid, bins, n_bins, opts, info, eager=eager)
     cropped = measurement if bins == (0, n_bins) else measurement.crop_time(*bins)
+    cropped, info["time_binning"] = with_time_binning(cropped, grid, time_binning)
+    factor = info["time_binning"]["factor"]
     start, stop = bins
     dt = measurement.data.dtype
-    arrays = {"bin_width": jnp.asarray(time.bin_width, dt)}
+    # the crop reads the capture's own bins; the methods were planned on the binned ones
+    arrays = {"raw_bin_width": jnp.asarray(time.bin_width, dt),
+              "bin_width": jnp.asarray(cropped.time.bin_width, dt)}
     if method in ("lct", "fk"):
         cfg = _plan_lattice_method(method, cropped, grid, opts, arrays, info)
     elif method == "phasor":
@@ -459,21 +469,21 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
     if wall is not None and wall.found:  # the same bins zeroed in every capture applied
         keep = (np.arange(start, stop)[None, :] >= wall.start[:, None])
         arrays["wall_keep"] = jnp.asarray(keep)
-    fn = _compile(method, cfg, start, stop, keep is not None)
+    fn = _compile(method, cfg, start, stop, keep is not None, factor)
     info.update(pure=True, options=dict(opts), time_plan_s=_time.perf_counter() - t_start)
     return Plan(method, grid, bins, n_bins, opts, info, fn=fn, arrays=arrays)
 
 
-def _compile(method, cfg, start, stop, mask_wall=False):
-    """The jitted apply: the bins the grid reaches (the wall return zeroed), then the method
-    (``cfg`` static)."""
+def _compile(method, cfg, start, stop, mask_wall=False, factor=1):
+    """The jitted apply: the bins the grid reaches (the wall return zeroed, ``factor`` bins
+    summed), then the method (``cfg`` static)."""
     impl = _APPLY[method]
 
     def run(arrays, data, t0, scan_arrays):
-        d, t0c = _crop(data, t0, start, stop, arrays["bin_width"])
+        d, t0c = _crop(data, t0, start, stop, arrays["raw_bin_width"])
         if mask_wall:
             d = jnp.where(arrays["wall_keep"], d, jnp.zeros((), d.dtype))
-        return impl(cfg, arrays, d, t0c, scan_arrays)
+        return impl(cfg, arrays, bin_data(d, factor), t0c, scan_arrays)
 
     return jax.jit(run)
 

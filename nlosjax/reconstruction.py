@@ -19,7 +19,14 @@ import numpy as np
 
 from .filters import FILTERS, apply_filter
 from .geometry import VolumeGrid
-from .grids import default_grid, find_wall_return, reachable_bins
+from .grids import (
+    bin_data,
+    binned_axis,
+    choose_time_binning,
+    default_grid,
+    find_wall_return,
+    reachable_bins,
+)
 from .measurement import Measurement
 from .memory import device_memory_limit, memory_budget, parse_bytes
 from .operators import backproject
@@ -210,6 +217,27 @@ def without_wall_return(measurement: Measurement, exclude_wall: bool = True):
     return measurement.with_data(data, wall_return=f"zeroed {wall.reason}"), wall
 
 
+def aligned_bins(bins, time, grid: VolumeGrid, binning=1) -> tuple[int, int]:
+    """``bins`` widened to whole groups of the binning factor (start down, stop up to
+    multiples of it, within the axis), so that the groups of summed bins are the same
+    whether or not the capture was cropped first."""
+    factor, _ = choose_time_binning(time, grid, binning)
+    return (bins[0] // factor) * factor, min(-(-bins[1] // factor) * factor, time.n_bins)
+
+
+def with_time_binning(measurement: Measurement, grid: VolumeGrid, binning=1):
+    """``(measurement, info)``: the capture with its bins summed as
+    :func:`nlosjax.grids.choose_time_binning` decides for ``grid``, and ``info["time_binning"]``
+    (``factor``, ``bin_width_m`` after binning, ``reason``)."""
+    factor, why = choose_time_binning(measurement.time, grid, binning)
+    if factor > 1:
+        measurement = measurement.with_data(bin_data(measurement.data, factor),
+                                            binned_axis(measurement.time, factor),
+                                            time_binning=f"x{factor}")
+    return measurement, {"factor": factor, "bin_width_m": float(measurement.time.bin_width),
+                         "reason": why}
+
+
 def derived_grid(measurement: Measurement, wall, max_shape) -> tuple[VolumeGrid, str]:
     """``(grid, why)``: the grid of a capture that comes without one —
     :func:`nlosjax.default_grid` (the scan's footprint; the depths the time window reaches),
@@ -230,7 +258,7 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
                 method: str | None = None,
                 *, crop_time: bool = True, max_shape=(128, 128, 128), memory_limit=None,
                 check_memory: bool = True, exclude_wall: bool = True,
-                **options) -> Reconstruction:
+                time_binning=1, **options) -> Reconstruction:
     """Reconstruct an albedo volume from a measurement.
 
     Parameters
@@ -249,6 +277,12 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
         Find the relay wall's direct return and zero it and its tail
         (:func:`nlosjax.grids.find_wall_return`; ``info["wall_return"]`` says what was found);
         a derived grid then starts where the tail ends.
+    time_binning : int or "grid"
+        Sum that many consecutive time bins after the crop (default 1: the bins as
+        measured); ``"grid"`` sums as many as one voxel step of path spans — faster on
+        captures binned far finer than the grid, at a measured cost in accuracy
+        (:func:`nlosjax.grids.choose_time_binning`). ``info["time_binning"]`` says what was
+        done.
     max_shape : tuple
         Upper bound on the derived grid's shape.
     memory_limit : int or str, optional
@@ -309,15 +343,17 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
         bins = reachable_bins(measurement.scan, measurement.time, grid)
         if bins[1] <= bins[0]:
             raise ValueError("grid: no time bin of the measurement reaches this grid")
+        bins = aligned_bins(bins, measurement.time, grid, time_binning)
     memory = None
     if check_memory:  # before the crop: that copies the transient
         memory = check_memory_fits(measurement, grid, bins, method, options, memory_limit,
                                    derived)
     if bins != (0, measurement.time.n_bins):
         measurement = measurement.crop_time(*bins)
+    measurement, binning = with_time_binning(measurement, grid, time_binning)
     albedo, info = fn(measurement, grid, timer=timer, **options)
     info = {"method": method, "method_reason": reason, "grid_derived": derived,
-            "grid_reason": grid_reason, "time_bins": bins,
+            "grid_reason": grid_reason, "time_bins": bins, "time_binning": binning,
             "wall_return": wall.info() if wall is not None else None,
             **info,
             **({} if memory is None else {"memory": memory}),

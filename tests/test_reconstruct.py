@@ -51,7 +51,7 @@ def test_time_cropping_changes_nothing_but_the_work():
     assert 0 <= start and stop < 400
     a = nj.reconstruct(m, GRID, method="bp", crop_time=True)
     b = nj.reconstruct(m, GRID, method="bp", crop_time=False)
-    assert a.info["time_bins"] == (start, stop)
+    assert a.info["time_bins"] == (start, stop) and a.info["time_binning"]["factor"] == 1
     # the cropped axis starts at t0 + start·w, rounded in float32: bin positions of paths
     # (≤ 1.5 m, 1 cm bins) move by ≲ 2·eps32·1.5/0.01 ≈ 4e-5 bins, that fraction of a weight
     # between neighbouring bins (measured 1e-5 of the largest voxel)

@@ -107,7 +107,8 @@ def main():
                 i = r.info
                 dec = i.get("time_deconvolution_s", i.get("time_filter_s", i.get("time_solve_s",
                                                                                   0.0)))
-                print(f"{name:<12}{i.get('time_backprojection_s', 0.0):>8.3f}{dec:>10.3f}"
+                bp_s = i.get("time_backprojection_s", i.get("time_apply_s", 0.0))  # planned: all
+                print(f"{name:<12}{bp_s:>8.3f}{dec:>10.3f}"
                       f"{first.info.get('time_kernel_s', 0.0):>10.3f}"
                       f"{i.get('iterations', ''):>7}"
                       f"{s['depth_mean'] * 1e3:>9.2f}{s['depth_median'] * 1e3:>11.2f}"

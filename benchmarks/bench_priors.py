@@ -40,7 +40,8 @@ PRIORS = [
 def row(label, r, bp_s, s=None):
     i = r.info
     n = i.get("iterations", "")
-    dec = i.get("time_deconvolution_s", 0.0)
+    # a planned method (gram-cg) runs as one program: its apply time stands for both
+    dec = i.get("time_deconvolution_s", i.get("time_apply_s", 0.0))
     per = dec / n if n else float("nan")
     txt = (f"{label:<16}{i.get('time_backprojection_s', 0.0):>8.3f}{dec:>9.3f}{str(n):>7}"
            f"{per * 1e3:>10.2f}{per / bp_s * 100 if n else float('nan'):>10.2f}")
@@ -71,7 +72,7 @@ def simulations(quick):
         for label, method, opts in PRIORS:
             nj.reconstruct(meas, grid, method=method, **opts)  # compile + kernel cache
             r = nj.reconstruct(meas, grid, method=method, **opts)
-            bp_s = bp_s or r.info["time_backprojection_s"]
+            bp_s = bp_s or r.info.get("time_backprojection_s", r.info.get("time_apply_s"))
             s = metrics.score(np.asarray(r.albedo, np.float64), grid, gt_depth, mask)
             print(row(label, r, bp_s, s))
 
@@ -98,7 +99,7 @@ def real(quick, out):
         for label, method, opts in PRIORS:
             nj.reconstruct(m, grid, method=method, **opts)
             r = nj.reconstruct(m, grid, method=method, **opts)
-            bp_s = bp_s or r.info["time_backprojection_s"]
+            bp_s = bp_s or r.info.get("time_backprojection_s", r.info.get("time_apply_s"))
             print(row(label, r, bp_s))
             mips[label] = np.asarray(r.albedo).max(axis=2)
         if out is not None:

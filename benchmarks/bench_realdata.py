@@ -109,7 +109,9 @@ def run_capture(name, args):
         i = r.info
         dec = i.get("time_deconvolution_s", i.get("time_filter_s", i.get("time_solve_s", 0.0)))
         top, lv = sharpness(albedo)
-        row = {"method": label, "bp_s": i.get("time_backprojection_s", 0.0), "deconv_s": dec,
+        # a planned method runs as one program (time_apply_s): backprojection and deconvolution
+        row = {"method": label, "bp_s": i.get("time_backprojection_s", i.get("time_apply_s", 0.0)),
+               "deconv_s": dec,
                "total_s": i["time_total_s"], "kernel_s": first.info.get("time_kernel_s"),
                "iterations": i.get("iterations"), "top5": top, "lapvar": lv,
                "albedo": albedo}

@@ -18,7 +18,7 @@ _EXPORTS = {
     "forward": "nlosjax.operators",
     "backproject": "nlosjax.operators",
     "backproject_data": "nlosjax.operators",
-    "reconstruct": "nlosjax.reconstruction",
+    "reconstruct": "nlosjax.planning",
     "Reconstruction": "nlosjax.reconstruction",
     "plan": "nlosjax.planning",
     "Plan": "nlosjax.planning",

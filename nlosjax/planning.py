@@ -40,9 +40,14 @@ from .grids import bin_data, reachable_bins
 from .lattice import find_lattice
 from .measurement import Measurement
 from .operators import backproject_data
-from .reconstruction import default_method
+from .reconstruction import (
+    Reconstruction,
+    _data_devices,
+    default_method,
+    run_method,
+)
 
-__all__ = ["Plan", "plan", "PURE_METHODS", "default_method"]
+__all__ = ["Plan", "plan", "reconstruct", "PURE_METHODS", "default_method"]
 
 PURE_METHODS = ("bp", "fbp", "gram-wiener", "gram-cg", "lct", "fk", "phasor")
 BACKPROJECTIONS = ("auto", "fast-confocal", "voxel")
@@ -124,9 +129,11 @@ def _backprojection(kind, cfg, arrays, data, t0, scan_arrays):
     return fn(cfg, arrays, data, t0, scan_arrays)
 
 
+# every apply returns ``(albedo, aux)``: aux holds what the apply decided or measured on this
+# capture (the GCV λ, the solver's iterations and flags) as arrays, for ``info``
 def _apply_bp(cfg, arrays, data, t0, scan_arrays):
     kind, bcfg = cfg
-    return _backprojection(kind, bcfg, arrays, data, t0, scan_arrays)
+    return _backprojection(kind, bcfg, arrays, data, t0, scan_arrays), {}
 
 
 def _apply_fbp(cfg, arrays, data, t0, scan_arrays):
@@ -134,7 +141,10 @@ def _apply_fbp(cfg, arrays, data, t0, scan_arrays):
 
     kind, bcfg, grid, filt, fopts = cfg
     vol = _backprojection(kind, bcfg, arrays, data, t0, scan_arrays)
-    return apply_filter(filt, vol, grid, **dict(fopts))
+    # the grid is the plan's constant: its voxel size is read on the host (the filters'
+    # kernels are built in numpy), not staged into the program
+    with jax.ensure_compile_time_eval():
+        return apply_filter(filt, vol, grid, **dict(fopts)), {}
 
 
 def _lambda(rule, G, b, arrays):
@@ -157,7 +167,8 @@ def _gram_rhs(kind, bcfg, arrays, data, t0, scan_arrays):
 def _apply_wiener(cfg, arrays, data, t0, scan_arrays):
     kind, bcfg, rule, boundary, taper = cfg
     G, b = _gram_rhs(kind, bcfg, arrays, data, t0, scan_arrays)
-    return G.wiener(b, _lambda(rule, G, b, arrays), boundary=boundary, taper=taper)
+    lam = _lambda(rule, G, b, arrays)
+    return G.wiener(b, lam, boundary=boundary, taper=taper), {"lambda": lam}
 
 
 def _apply_gram_cg(cfg, arrays, data, t0, scan_arrays):
@@ -165,11 +176,13 @@ def _apply_gram_cg(cfg, arrays, data, t0, scan_arrays):
 
     kind, bcfg, rtol, max_steps, solver, warm = cfg
     G, b = _gram_rhs(kind, bcfg, arrays, data, t0, scan_arrays)
-    x0 = None
+    x0, aux = None, {}
     if warm is not None:  # reconstruct's warm start: the Wiener solve, not differentiated
-        x0 = jax.lax.stop_gradient(wiener(G, b, _lambda(warm, G, b, arrays)))
+        aux["warm_start_lambda"] = _lambda(warm, G, b, arrays)
+        x0 = jax.lax.stop_gradient(wiener(G, b, aux["warm_start_lambda"]))
     # lineax differentiates the solve through its solution (implicit), not its iterations
-    return gram_cg(G, b, rtol, max_steps, x0, solver)[0]
+    x, info = gram_cg(G, b, rtol, max_steps, x0, solver)
+    return x, {**aux, **info}
 
 
 def _apply_lct(cfg, arrays, data, t0, scan_arrays):
@@ -180,7 +193,7 @@ def _apply_lct(cfg, arrays, data, t0, scan_arrays):
     src = source_edges(t0, arrays["bin_width"], st.k0, data.shape[1], jnp).astype(st.dt)
     _, v_edges, n0, w0, w1, inv = arrays["lct"]
     R = _lct_core(st.data(data), src, v_edges, n0, w0, w1, inv, st.shape, st.n, st.power)
-    return st.finish(R, False)
+    return st.finish(R, False), {}
 
 
 def _apply_fk(cfg, arrays, data, t0, scan_arrays):
@@ -193,7 +206,7 @@ def _apply_fk(cfg, arrays, data, t0, scan_arrays):
     fx, fy, fs, fz, _ = arrays["fk"]
     phase = st.phase_for(phi, jnp).astype(st.cdt)
     vol = _fk_core(st.psi(data, phi), fx, fy, fs, fz, phase, st.shape, st.n, st.interp)
-    return st.finish(vol, False)
+    return st.finish(vol, False), {}
 
 
 def _apply_phasor(cfg, arrays, data, t0, scan_arrays):
@@ -202,9 +215,9 @@ def _apply_phasor(cfg, arrays, data, t0, scan_arrays):
     st, template, time = cfg
     if st.propagation == "rsd":
         _guard_points(scan_arrays)  # the sensor lattice (and the FFT sizes) are the plan's
-        return run_rsd(st, data, t0)
+        return run_rsd(st, data, t0), {}
     scan = _with_arrays(template, scan_arrays)
-    return run_backprojection(st, scan, _time_at(time, t0, arrays), data)
+    return run_backprojection(st, scan, _time_at(time, t0, arrays), data), {}
 
 
 _APPLY = {"bp": _apply_bp, "fbp": _apply_fbp, "gram-wiener": _apply_wiener,
@@ -267,6 +280,13 @@ class Plan:
         """The albedo ``(n_x, n_y, n_z)`` from the transients ``(n_pairs, n_bins)``, the time
         origin ``t0`` (m of path) and the scan (its points and normals; its static fields are
         not read). Pure: jit, grad and vmap it."""
+        return self.apply_with_info(data, t0, scan)[0]
+
+    def apply_with_info(self, data, t0, scan: Scan):
+        """``(albedo, aux)``: :meth:`apply` and what it decided or measured on this capture,
+        as arrays — ``lambda`` (gram-wiener's GCV choice), the solver's ``iterations``,
+        ``converged``, residuals (gram-cg); ``{}`` for the other methods. Pure as
+        :meth:`apply`."""
         if not self.pure:
             raise ValueError(f"method {self.method!r}: its plan is applied eagerly; call the "
                              "plan with a Measurement (or use nlosjax.reconstruct)")
@@ -428,8 +448,6 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
     n_bins = time.n_bins
     if method not in PURE_METHODS:
         def eager(m):
-            from .reconstruction import reconstruct
-
             return reconstruct(m, grid, method, crop_time=crop_time, exclude_wall=exclude_wall,
                                time_binning=time_binning, **options).albedo
 
@@ -542,10 +560,12 @@ def _fixed_lambda(G, b, snr, arrays) -> float:
 def _plan_kernel(meas, grid, opts, arrays, info):
     from .deconv import gram_kernel
 
+    t = _time.perf_counter()
     k = gram_kernel(meas, grid, opts["kernel"], falloff=bool(opts["falloff"]),
                     interp=opts["interp"], kernel_options=opts.get("kernel_options"),
                     pair_chunk=opts.get("pair_chunk"))
-    G = k.operator(grid, dtype=meas.data.dtype)
+    G = jax.block_until_ready(k.operator(grid, dtype=meas.data.dtype))
+    info["time_kernel_s"] = _time.perf_counter() - t
     arrays["G"] = G
     energy = k.info.get("energy_fraction")
     info.update(kernel=k.method, fft_shape=G.fft_shape,
@@ -598,6 +618,7 @@ def _plan_lattice_method(method, meas, grid, opts, arrays, info):
                        dtype=opts.get("dtype"))
         arrays["lct"] = st.arrays()
         info["fft_shape"] = st.shape
+        info["lct"] = st.info()
     else:
         from .baselines.fk import fk_setup
 
@@ -605,4 +626,126 @@ def _plan_lattice_method(method, meas, grid, opts, arrays, info):
                       interp=opts["interp"], dtype=opts.get("dtype"))
         arrays["fk"] = st.arrays()
         info["fft_shape"] = st.shape
+        info["fk"] = st.info()
     return st
+
+
+def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
+                method: str | None = None,
+                *, crop_time: bool = True, max_shape=(128, 128, 128), memory_limit=None,
+                check_memory: bool = True, exclude_wall: bool = True,
+                time_binning=1, backprojection: str = "auto", **options) -> Reconstruction:
+    """Reconstruct an albedo volume from a measurement: :func:`plan`, then its pure apply.
+
+    For the methods of :data:`PURE_METHODS` this is ``plan(...)`` and the plan applied to the
+    measurement (one compiled program; ``info`` is the plan's, with ``time_plan_s`` — the host
+    side: kernel, setup — and ``time_apply_s``, compilation included on a first call). The
+    other methods, and captures whose data are sharded over pairs (their sharded backends
+    dispatch eagerly), run stage by stage (:func:`nlosjax.reconstruction.run_method`, each
+    stage timed).
+
+    Parameters
+    ----------
+    measurement : Measurement
+    grid : VolumeGrid, optional
+        Voxel grid. Derived from the data when omitted (:func:`nlosjax.grids.default_grid`:
+        the scan's lateral footprint, the depths the time window reaches, voxels of half a bin).
+    method : str, optional
+        One of ``nlosjax.reconstruction.METHODS`` (``"bp"``, ``"fbp"``, and the methods of the
+        solver modules as they are imported). ``None`` (default): :func:`default_method`
+        (``"gram-wiener"``); ``info["method_reason"]`` says why.
+    crop_time : bool
+        Drop the time bins that no voxel of the grid can reach before reconstructing.
+    exclude_wall : bool
+        Find the relay wall's direct return and zero it and its tail
+        (:func:`nlosjax.grids.find_wall_return`; ``info["wall_return"]`` says what was found);
+        a derived grid then starts where the tail ends.
+    time_binning : int or "grid"
+        Sum that many consecutive time bins after the crop (default 1: the bins as
+        measured); ``"grid"`` sums as many as one voxel step of path spans — faster on
+        captures binned far finer than the grid, at a measured cost in accuracy
+        (:func:`nlosjax.grids.choose_time_binning`). ``info["time_binning"]`` says what was
+        done.
+    max_shape : tuple
+        Upper bound on the derived grid's shape.
+    memory_limit : int or str, optional
+        Bytes the run may use on its device (``8e9``, ``"8GB"``, ``"512MiB"``); default
+        :func:`nlosjax.memory.device_memory_limit` (``NLOSJAX_DEVICE_MEMORY``, else the
+        device's limit, else the host's memory shared among its devices).
+    check_memory : bool
+        Estimate the run's peak memory first (:func:`nlosjax.memory.memory_budget`: shapes
+        only, no compilation, milliseconds) and refuse it when it exceeds ``memory_limit``.
+        ``False`` skips the check.
+    backprojection : {"auto", "fast-confocal", "voxel"}
+        For ``bp``, ``fbp`` and the gram-* methods: as for :func:`plan` (``"auto"``: the
+        O(n³ log n) confocal backprojection where it applies, else the exact voxel-driven one;
+        ``info["backprojection_reason"]`` says which and why).
+    **options
+        Method options (``falloff``, ``interp``, ``filter``, ...); unknown ones raise.
+
+    Returns
+    -------
+    Reconstruction
+        ``info["memory"]``: the estimate (``estimate_bytes``, ``limit_bytes``, the peak
+        ``stage``) when the check ran.
+
+    Raises
+    ------
+    nlosjax.memory.MemoryPlanError
+        (a ``ValueError``) when the estimate exceeds the limit, before anything runs; its
+        message names the need, the biggest arrays and the remedies that fit (a smaller
+        grid, pair chunking, fewer bins, sharding over devices); ``.plan`` holds the estimate.
+    ValueError
+        For an unknown method or option, or an invalid value.
+    """
+    if isinstance(measurement, Reconstruction):
+        raise ValueError("measurement: expected a nlosjax.Measurement (a capture), got a "
+                         "Reconstruction (an albedo volume, e.g. nlosjax.load of a file that "
+                         "nlosjax.save wrote from a reconstruction); load the capture instead")
+    if not isinstance(measurement, Measurement):
+        raise ValueError(
+            f"measurement: expected a nlosjax.Measurement, got {type(measurement).__name__}")
+    common = dict(crop_time=crop_time, max_shape=max_shape, memory_limit=memory_limit,
+                  check_memory=check_memory, exclude_wall=exclude_wall,
+                  time_binning=time_binning)
+    name = default_method(measurement)[0] if method is None else method
+    # nmo converts the scan before LCT/f-k (no plan of its own); sharded data dispatch to
+    # their sharded backends eagerly
+    eager = (name not in PURE_METHODS or _data_devices(measurement.data)[1] > 1
+             or bool(options.get("nmo", False)))
+    if eager:
+        if backprojection not in BACKPROJECTIONS:
+            raise ValueError(f"backprojection: expected one of {BACKPROJECTIONS}, got "
+                             f"{backprojection!r}")
+        if backprojection != "auto":  # the eager bp/fbp are voxel-driven; gram-* choose
+            if name.startswith("gram-"):
+                options = {**options, "fast_bp": backprojection == "fast-confocal"}
+            elif name not in ("bp", "fbp") or backprojection == "fast-confocal":
+                raise ValueError(f"backprojection={backprojection!r}: not available for "
+                                 f"method {name!r} on this capture (sharded data run the "
+                                 "voxel-driven backprojection)")
+        return run_method(measurement, grid, method, **common, **options)
+    t_start = _time.perf_counter()
+    p = plan(measurement, grid, method, backprojection=backprojection, **common, **options)
+    t_plan = _time.perf_counter()
+    albedo, aux = jax.block_until_ready(
+        p.apply_with_info(measurement.data, measurement.time.t0, measurement.scan))
+    t_end = _time.perf_counter()
+    info = {**p.info, **_host_values(p, aux), "time_plan_s": t_plan - t_start,
+            "time_apply_s": t_end - t_plan, "time_total_s": t_end - t_start}
+    return Reconstruction(albedo=albedo, grid=p.grid, info=info)
+
+
+def _host_values(p: Plan, aux: dict) -> dict:
+    """The apply's diagnostics as ``info`` entries (Python numbers)."""
+    from .deconv import _info, lambda_info
+
+    out = {}
+    if "lambda" in aux and "lambda" not in p.info:  # a fixed λ is the plan's (host) value
+        out.update(lambda_info(p._arrays["G"], float(aux["lambda"])))
+    solver = {k: v for k, v in aux.items() if k not in ("lambda", "warm_start_lambda")}
+    if solver:
+        out.update(_info(solver))
+    if "warm_start_lambda" in aux:
+        out["warm_start_lambda"] = float(aux["warm_start_lambda"])
+    return out

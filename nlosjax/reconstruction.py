@@ -1,9 +1,11 @@
-"""``nlosjax.reconstruct``: one verb for every reconstruction method.
+"""The registry of reconstruction methods and the eager run of one.
 
 Methods register themselves with :func:`register_method`; each takes the (time-cropped)
-measurement, the grid and keyword options and returns ``(albedo, info)``. ``reconstruct`` adds
-the grid derivation, the time cropping, the memory check (:mod:`nlosjax.memory`: a request
-that would not fit is refused before it runs), the timings and the options used to ``info``.
+measurement, the grid and keyword options and returns ``(albedo, info)``. :func:`run_method`
+adds the grid derivation, the time cropping, the memory check (:mod:`nlosjax.memory`: a
+request that would not fit is refused before it runs), the timings and the options used to
+``info``. :func:`nlosjax.reconstruct` (in :mod:`nlosjax.planning`, above the backends) is a
+plan and its pure apply for the methods that have one, and this eager run for the others.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from .measurement import Measurement
 from .memory import device_memory_limit, memory_budget, parse_bytes
 from .operators import backproject
 
-__all__ = ["Reconstruction", "reconstruct", "register_method", "METHODS", "method_names",
+__all__ = ["Reconstruction", "run_method", "register_method", "METHODS", "method_names",
            "check_method", "method_options", "default_method"]
 
 METHODS: dict[str, Callable[..., tuple[Any, dict]]] = {}
@@ -254,62 +256,15 @@ def derived_grid(measurement: Measurement, wall, max_shape) -> tuple[VolumeGrid,
     return default_grid(measurement.scan, time, max_shape=max_shape), why
 
 
-def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
-                method: str | None = None,
-                *, crop_time: bool = True, max_shape=(128, 128, 128), memory_limit=None,
-                check_memory: bool = True, exclude_wall: bool = True,
-                time_binning=1, **options) -> Reconstruction:
-    """Reconstruct an albedo volume from a measurement.
-
-    Parameters
-    ----------
-    measurement : Measurement
-    grid : VolumeGrid, optional
-        Voxel grid. Derived from the data when omitted (:func:`nlosjax.grids.default_grid`:
-        the scan's lateral footprint, the depths the time window reaches, voxels of half a bin).
-    method : str, optional
-        One of ``nlosjax.reconstruction.METHODS`` (``"bp"``, ``"fbp"``, and the methods of the
-        solver modules as they are imported). ``None`` (default): :func:`default_method`
-        (``"gram-wiener"``); ``info["method_reason"]`` says why.
-    crop_time : bool
-        Drop the time bins that no voxel of the grid can reach before reconstructing.
-    exclude_wall : bool
-        Find the relay wall's direct return and zero it and its tail
-        (:func:`nlosjax.grids.find_wall_return`; ``info["wall_return"]`` says what was found);
-        a derived grid then starts where the tail ends.
-    time_binning : int or "grid"
-        Sum that many consecutive time bins after the crop (default 1: the bins as
-        measured); ``"grid"`` sums as many as one voxel step of path spans — faster on
-        captures binned far finer than the grid, at a measured cost in accuracy
-        (:func:`nlosjax.grids.choose_time_binning`). ``info["time_binning"]`` says what was
-        done.
-    max_shape : tuple
-        Upper bound on the derived grid's shape.
-    memory_limit : int or str, optional
-        Bytes the run may use on its device (``8e9``, ``"8GB"``, ``"512MiB"``); default
-        :func:`nlosjax.memory.device_memory_limit` (``NLOSJAX_DEVICE_MEMORY``, else the
-        device's limit, else the host's memory shared among its devices).
-    check_memory : bool
-        Estimate the run's peak memory first (:func:`nlosjax.memory.memory_budget`: shapes
-        only, no compilation, milliseconds) and refuse it when it exceeds ``memory_limit``.
-        ``False`` skips the check.
-    **options
-        Method options (``falloff``, ``interp``, ``filter``, ...); unknown ones raise.
-
-    Returns
-    -------
-    Reconstruction
-        ``info["memory"]``: the estimate (``estimate_bytes``, ``limit_bytes``, the peak
-        ``stage``) when the check ran.
-
-    Raises
-    ------
-    nlosjax.memory.MemoryPlanError
-        (a ``ValueError``) when the estimate exceeds the limit, before anything runs; its
-        message names the need, the biggest arrays and the remedies that fit (a smaller
-        grid, pair chunking, fewer bins, sharding over devices); ``.plan`` holds the estimate.
-    ValueError
-        For an unknown method or option, or an invalid value.
+def run_method(measurement: Measurement, grid: VolumeGrid | None = None,
+               method: str | None = None,
+               *, crop_time: bool = True, max_shape=(128, 128, 128), memory_limit=None,
+               check_memory: bool = True, exclude_wall: bool = True,
+               time_binning=1, **options) -> Reconstruction:
+    """A registered method run eagerly, stage by stage (each stage timed): what
+    :func:`nlosjax.reconstruct` runs for the methods that have no pure plan (the iterative
+    priors, the full-operator solves) and for captures sharded over pairs. The parameters
+    and the result are :func:`nlosjax.reconstruct`'s.
     """
     if isinstance(measurement, Reconstruction):
         raise ValueError("measurement: expected a nlosjax.Measurement (a capture), got a "

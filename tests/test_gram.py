@@ -408,7 +408,7 @@ def test_reconstruct_gram_methods_report_times_and_find_a_point(method):
     rho[2, 3, 2] = 1.0
     m = nj.Measurement(SCAN, TIME, nj.forward(SCAN, TIME, GRID, rho))
     r = nj.reconstruct(m, GRID, method=method, kernel_options={"cache": False})
-    assert {"time_backprojection_s", "time_deconvolution_s", "time_kernel_s"} <= set(r.info)
+    assert {"time_plan_s", "time_apply_s", "time_kernel_s"} <= set(r.info)
     idx = np.unravel_index(int(np.argmax(np.asarray(r.albedo))), GRID.shape)
     assert idx == (2, 3, 2)
     if method == "gram-cg":

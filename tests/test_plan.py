@@ -64,9 +64,10 @@ def test_jit_and_vmap_equal_the_eager_apply_and_reconstruct(capture, method):
     kw = {"fast_bp": p.info["backprojection"] == "fast-confocal"} if method.startswith("gram") \
         else {}
     if method in ("bp", "fbp") and p.info["backprojection"] == "fast-confocal":
-        ref = p(m)  # reconstruct's bp is voxel-driven; compared below with backprojection=voxel
+        ref = p(m)  # compared below with backprojection=voxel, reconstruct's too
         pv = plan(m, GRID, method, backprojection="voxel")
-        ref_v = nj.reconstruct(m, GRID, method).albedo
+        assert np.array_equal(nj.reconstruct(m, GRID, method).albedo, ref)  # plan + apply
+        ref_v = nj.reconstruct(m, GRID, method, backprojection="voxel").albedo
         np.testing.assert_allclose(pv(m), ref_v, rtol=1e-5, atol=1e-5 * float(jnp.abs(ref_v).max()))
         # the fast path is within its stated ~1 % (2 % here, a coarse 8x8x6 grid)
         assert float(jnp.abs(ref - ref_v).max()) <= 0.03 * float(jnp.abs(ref_v).max())

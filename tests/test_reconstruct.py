@@ -24,14 +24,16 @@ def _point_scene(ix=5, iy=7, iz=9, time=TIME, grid=GRID):
 
 def test_bp_and_fbp_match_their_definitions():
     m = _point_scene()
-    bp = nj.reconstruct(m, GRID, method="bp", crop_time=False)
+    # the exact (voxel-driven) operator; "auto" takes the fast confocal one on this lattice
+    bp = nj.reconstruct(m, GRID, method="bp", crop_time=False, backprojection="voxel")
     np.testing.assert_allclose(bp.albedo, nj.backproject(m, GRID, falloff=False), rtol=1e-12)
-    fbp = nj.reconstruct(m, GRID, method="fbp", falloff=True, crop_time=False)
+    fbp = nj.reconstruct(m, GRID, method="fbp", falloff=True, crop_time=False,
+                         backprojection="voxel")
     np.testing.assert_allclose(
         fbp.albedo, filters.laplacian(nj.backproject(m, GRID, falloff=True)), rtol=1e-12)
     for r in (bp, fbp):
         assert r.albedo.shape == GRID.shape and r.grid is GRID
-        assert r.info["time_backprojection_s"] > 0 and r.info["time_total_s"] > 0
+        assert r.info["time_apply_s"] > 0 and r.info["time_total_s"] > 0
         assert r.info["options"]["interp"] == "linear"
 
 

@@ -77,8 +77,7 @@ def test_the_plan_bins_inside_its_apply(method):
     m = _measurement()
     p = nj.plan(m, GRID, method, backprojection="voxel", time_binning="grid")
     assert p.info["time_binning"]["factor"] == 10
-    voxel = {"fast_bp": False} if method.startswith("gram") else {}
-    ref = nj.reconstruct(m, GRID, method, time_binning=10, **voxel).albedo
+    ref = nj.reconstruct(m, GRID, method, time_binning=10, backprojection="voxel").albedo
     out = p(m)
     np.testing.assert_allclose(out, ref, rtol=2e-4, atol=2e-5 * float(jnp.max(jnp.abs(ref))))
     # pure: jit, and grad with respect to the raw (unbinned) data

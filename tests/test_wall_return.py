@@ -42,11 +42,11 @@ def test_confocal_return_found_and_zeroed_with_its_tail():
     first_signal = int(np.argmax(clean.sum(0) > 0))  # the hidden point's first bin
     assert 15 <= w.start.min() and w.start.max() <= first_signal  # the tail, not the scene
     m = nj.Measurement(scan, TIME, data.astype(np.float32))
-    r = nj.reconstruct(m, GRID, "bp")
+    r = nj.reconstruct(m, GRID, "bp", backprojection="voxel")
     assert r.info["wall_return"]["found"]
     keep = np.arange(TIME.n_bins)[None, :] >= w.start[:, None]
     zeroed = nj.Measurement(scan, TIME, np.where(keep, data, 0.0).astype(np.float32))
-    ref = nj.reconstruct(zeroed, GRID, "bp", exclude_wall=False)
+    ref = nj.reconstruct(zeroed, GRID, "bp", exclude_wall=False, backprojection="voxel")
     np.testing.assert_allclose(r.albedo, ref.albedo, rtol=1e-6)
     # a derived grid starts where the tail ends: no voxel left between the wall and the tail
     d = nj.reconstruct(m, method="bp", max_shape=(8, 8, 16))

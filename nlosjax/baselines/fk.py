@@ -140,12 +140,14 @@ class FKSetup:
         h = float(z_edges[1] - z_edges[0])
         vol = box_resample(vol * ds, jnp.asarray(src, dt), jnp.asarray(z_edges, dt)) / h
         albedo = lateral_resample(vol, self.lat, grid)
-        if not return_info:
-            return albedo
-        info = {"padded_shape": self.shape, "depth_step_m": ds, "time_phase_m": float(self.phi),
-                "lattice_shape": self.lat.shape, "lattice_pitch_m": self.lat.pitch,
-                "fft_mb": float(np.prod(self.shape) * 2 * dt.itemsize / 2**20)}
-        return albedo, info
+        return (albedo, self.info()) if return_info else albedo
+
+    def info(self) -> dict:
+        """The padded shape, depth step, time phase and the FFT's memory (``info["fk"]``)."""
+        return {"padded_shape": self.shape, "depth_step_m": self.ds,
+                "time_phase_m": float(self.phi), "lattice_shape": self.lat.shape,
+                "lattice_pitch_m": self.lat.pitch,
+                "fft_mb": float(np.prod(self.shape) * 2 * self.dt.itemsize / 2**20)}
 
 
 def fk_setup(scan, time, lat, grid, *, falloff=True, interp="linear", dtype=None) -> FKSetup:

@@ -207,15 +207,16 @@ class LCTSetup:
         h = float(np.asarray(grid.hi)[2] - np.asarray(grid.lo)[2]) / grid.shape[2]
         vol = box_resample(R * dv, jnp.asarray(v_edges, dt), jnp.asarray(self.u_edges, dt)) / h
         albedo = lateral_resample(vol, self.lat, grid)
-        if not return_info:
-            return albedo
-        shape = self.shape
-        info = {"n_v": self.n[2], "v_range_m2": (float(v_edges[0]), float(v_edges[-1])),
+        return (albedo, self.info()) if return_info else albedo
+
+    def info(self) -> dict:
+        """The ladder, the padded shape and the FFT's memory (``info["lct"]``)."""
+        shape, v_edges = self.shape, self.v_edges
+        return {"n_v": self.n[2], "v_range_m2": (float(v_edges[0]), float(v_edges[-1])),
                 "padded_shape": shape, "lattice_shape": self.lat.shape,
                 "lattice_pitch_m": self.lat.pitch,
-                "fft_mb": float(np.prod(shape[:2]) * (shape[2] // 2 + 1) * 2 * dt.itemsize
-                                / 2**20)}
-        return albedo, info
+                "fft_mb": float(np.prod(shape[:2]) * (shape[2] // 2 + 1) * 2
+                                * self.dt.itemsize / 2**20)}
 
 
 def _interp_and_grid(scan, time, interp, grid):

@@ -391,7 +391,7 @@ def _reference(run: S.Run, prepared: _Prepared, grid, out: Path):
     """The reference volume (computed once, stored under ``<name>/_reference/``)."""
     import h5py
 
-    from ..reconstruction import reconstruct
+    from ..planning import reconstruct
 
     ref = run.config.metrics.reference
     folder = _reference_folder(run, out)
@@ -480,7 +480,7 @@ def _execute(run: S.Run, folder: Path, ctx: dict) -> dict:
     """Reconstruct, score and write one run; returns the metrics dict."""
     import jax
 
-    from ..reconstruction import reconstruct
+    from ..planning import reconstruct
 
     stage = "data"
     try:

@@ -232,7 +232,7 @@ def run_demo(out="nlosjax-demo", cfg: DemoConfig = DemoConfig(), methods=None, *
     dict with ``rows`` (one per method: timings and scores; ``error`` when a method failed),
     ``table`` (text), ``out`` (Path) and ``setup`` (a description).
     """
-    from ..reconstruction import reconstruct
+    from ..planning import reconstruct
 
     t_start = time.perf_counter()
     out = Path(out)

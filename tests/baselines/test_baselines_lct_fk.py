@@ -123,7 +123,7 @@ def test_reconstruct_method(point_capture, method):
     grid = _native(meas)
     r = nj.reconstruct(meas, grid, method=method, falloff=True, interp="linear")
     assert r.albedo.shape == grid.shape
-    assert r.info["method"] == method and f"time_{method}_s" in r.info
+    assert r.info["method"] == method and r.info["time_apply_s"] > 0
     assert r.info["options"]["interp"] == "linear"
     pos, _ = peak_position(r.albedo, grid)
     assert abs(pos[2] - p[2]) <= 0.0051

@@ -120,7 +120,7 @@ def test_reconstruct_plan_and_info():
     r = nj.reconstruct(m, GRID, "phasor")
     assert r.info["phasor"]["propagation"] == "rsd"
     assert r.info["options"]["wavelength"] == pytest.approx(4 * 0.6 / 16, rel=1e-6)  # 4 pitches
-    assert r.info["time_phasor_s"] > 0
+    assert r.info["time_apply_s"] > 0
     p = nj.plan(m, GRID, "phasor")
     assert p.pure and p.info["phasor"]["n_frequencies"] > 1
     np.testing.assert_allclose(p(m), r.albedo, rtol=1e-5, atol=1e-5 * float(r.albedo.max()))

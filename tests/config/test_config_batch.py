@@ -16,7 +16,7 @@ import pytest
 from config_helpers import TINY, temp_files, write
 
 import nlosjax as nj
-from nlosjax import cli, reconstruction
+from nlosjax import cli, planning, reconstruction
 from nlosjax.cli import ExitCode
 from nlosjax.config import batch, schema
 
@@ -30,13 +30,13 @@ def tiny(tmp_path, methods="[bp, {method: fbp, sweep: {filter: [laplacian, depth
 
 def count_reconstructions(monkeypatch):
     calls = []
-    real = reconstruction.reconstruct
+    real = planning.reconstruct
 
     def counting(meas, grid=None, method="fbp", **kw):
         calls.append(method)
         return real(meas, grid, method, **kw)
 
-    monkeypatch.setattr(reconstruction, "reconstruct", counting)
+    monkeypatch.setattr(planning, "reconstruct", counting)
     return calls
 
 
@@ -78,7 +78,7 @@ def test_tiny_batch_end_to_end(tmp_path):
             assert np.isfinite(m[k]), k
         assert 0 <= m["depth_mean"] <= m["depth_rmse"] + 1e-12 and 0 <= m["iou"] <= 1
         t = rec["timings"]
-        assert t["time_total_s"] > 0 and t["time_warm_s"] > 0 and t["time_backprojection_s"] > 0
+        assert t["time_total_s"] > 0 and t["time_warm_s"] > 0 and t["time_apply_s"] > 0
         assert rec["params"] == run.params and rec["grid"]["shape"] == [8, 8, 8]
         prov = json.loads((folder / "provenance.json").read_text())
         assert prov["resolved"]["method"] == run.method.method

@@ -27,7 +27,9 @@ backend, the core never does.
 
 from __future__ import annotations
 
+import collections
 import functools
+import hashlib
 import time as _time
 
 import equinox as eqx
@@ -36,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .geometry import Scan, VolumeGrid
-from .grids import bin_data, reachable_bins
+from .grids import bin_data, find_wall_return, reachable_bins
 from .lattice import find_lattice
 from .measurement import Measurement
 from .operators import backproject_data
@@ -350,7 +352,7 @@ def _choose_backprojection(meas, grid, want, falloff, interp, cosines, lat):
 def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str | None = None,
          *, crop_time: bool = True, max_shape=(128, 128, 128), backprojection: str = "auto",
          memory_limit=None, check_memory: bool = True, exclude_wall: bool = True,
-         time_binning=1, **options) -> Plan:
+         time_binning=1, _wall=None, **options) -> Plan:
     """Decide a reconstruction for this capture once; returns a :class:`Plan`.
 
     Parameters
@@ -424,7 +426,7 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
                              f"backprojection={backprojection!r}")
         backprojection = asked
     scan, time = measurement.scan, measurement.time
-    measurement, wall = without_wall_return(measurement, exclude_wall)
+    measurement, wall = without_wall_return(measurement, exclude_wall, _wall)
     info["wall_return"] = None if wall is None else wall.info()
     derived = grid is None
     info["grid_reason"] = "asked for"
@@ -725,15 +727,75 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
                                  f"method {name!r} on this capture (sharded data run the "
                                  "voxel-driven backprojection)")
         return run_method(measurement, grid, method, **common, **options)
+    if grid is not None and not isinstance(grid, VolumeGrid):
+        raise ValueError(f"grid: expected a nlosjax.VolumeGrid or None, got {type(grid).__name__}")
     t_start = _time.perf_counter()
-    p = plan(measurement, grid, method, backprojection=backprojection, **common, **options)
+    wall = None
+    if exclude_wall is True:  # found once: the plan's key and the plan both need it
+        wall = find_wall_return(measurement.scan, measurement.time, measurement.data)
+    key = _plan_key(measurement, grid, method, backprojection, common, options, wall)
+    p = _PLANS.get(key)
+    cached = p is not None
+    if cached:
+        _PLANS.move_to_end(key)
+    else:
+        p = plan(measurement, grid, method, backprojection=backprojection, _wall=wall,
+                 **common, **options)
+        if key is not None:
+            _PLANS[key] = p
+            while len(_PLANS) > _PLAN_CACHE_SIZE:
+                _PLANS.popitem(last=False)
     t_plan = _time.perf_counter()
     albedo, aux = jax.block_until_ready(
         p.apply_with_info(measurement.data, measurement.time.t0, measurement.scan))
     t_end = _time.perf_counter()
-    info = {**p.info, **_host_values(p, aux), "time_plan_s": t_plan - t_start,
-            "time_apply_s": t_end - t_plan, "time_total_s": t_end - t_start}
+    info = {**p.info, **_host_values(p, aux), "plan_reused": cached,
+            "time_plan_s": t_plan - t_start, "time_apply_s": t_end - t_plan,
+            "time_total_s": t_end - t_start}
     return Reconstruction(albedo=albedo, grid=p.grid, info=info)
+
+
+# reconstruct keeps its last plans: another call on the same geometry with the same options
+# (a warm call, a second capture of the same setup) applies the compiled program again instead
+# of planning and compiling anew (each plan's apply is its own jitted function)
+_PLAN_CACHE_SIZE = 4
+_PLANS: collections.OrderedDict = collections.OrderedDict()
+
+
+def _plain(v) -> bool:
+    """Whether ``v`` is made of values whose repr identifies them (no arrays, no objects)."""
+    if v is None or isinstance(v, (bool, int, float, str)):
+        return True
+    if isinstance(v, (tuple, list)):
+        return all(_plain(x) for x in v)
+    if isinstance(v, dict):
+        return all(isinstance(k, str) and _plain(x) for k, x in v.items())
+    return False
+
+
+def _plan_key(measurement, grid, method, backprojection, common, options, wall):
+    """A digest of everything a plan depends on — the geometry (points, normals, time axis),
+    the data's shape and dtype, the grid, the options and the wall return found in the data —
+    or ``None`` when an option is not a plain value (a Kernel object, an array) or the plan
+    would read the data themselves (``lambda_rule="plan"``)."""
+    if not (_plain(options) and _plain(common)) or options.get("lambda_rule") == "plan":
+        return None
+    h = hashlib.sha256()
+    scan, time = measurement.scan, measurement.time
+    parts = [repr((method, backprojection, sorted(common.items()), sorted(options.items()),
+                   scan.kind, scan.grid_shape, float(time.t0), float(time.bin_width),
+                   time.n_bins, tuple(measurement.data.shape), str(measurement.data.dtype)))]
+    if grid is not None:
+        parts.append(repr((tuple(np.asarray(grid.lo).tolist()),
+                           tuple(np.asarray(grid.hi).tolist()), tuple(grid.shape))))
+    for s in parts:
+        h.update(s.encode())
+    for a in _scan_arrays(scan):
+        h.update(b"-" if a is None else np.ascontiguousarray(np.asarray(a)).tobytes())
+    if wall is not None:
+        h.update(repr(wall.found).encode())
+        h.update(np.ascontiguousarray(wall.start).tobytes())
+    return h.hexdigest()
 
 
 def _host_values(p: Plan, aux: dict) -> dict:

@@ -200,15 +200,16 @@ def check_memory_fits(measurement: Measurement, grid: VolumeGrid, bins, method: 
                          grid_derived=grid_derived).check().as_info()
 
 
-def without_wall_return(measurement: Measurement, exclude_wall: bool = True):
+def without_wall_return(measurement: Measurement, exclude_wall: bool = True, wall=None):
     """``(measurement, wall)``: the capture with its direct wall return and tail zeroed
-    (:func:`nlosjax.grids.find_wall_return`) when one is found, and what was found (``None``
-    with ``exclude_wall=False``)."""
+    (:func:`nlosjax.grids.find_wall_return`, or ``wall`` when the caller found it already)
+    when one is found, and what was found (``None`` with ``exclude_wall=False``)."""
     if not isinstance(exclude_wall, bool):
         raise ValueError(f"exclude_wall: expected True or False, got {exclude_wall!r}")
     if not exclude_wall:
         return measurement, None
-    wall = find_wall_return(measurement.scan, measurement.time, measurement.data)
+    if wall is None:
+        wall = find_wall_return(measurement.scan, measurement.time, measurement.data)
     if not wall.found:
         return measurement, wall
     keep = np.arange(measurement.time.n_bins)[None, :] >= wall.start[:, None]

@@ -281,3 +281,22 @@ def test_nj_plan_stays_the_function_after_its_module_is_imported():
 
     importlib.import_module("nlosjax.planning")
     assert callable(nj.plan) and nj.plan is plan
+
+
+def test_reconstruct_is_the_plan_applied_and_reuses_its_plan(capture):
+    m = capture
+    first = nj.reconstruct(m, GRID, "gram-wiener", **ANALYTIC)
+    again = nj.reconstruct(m.with_data(m.data * 2.0), GRID, "gram-wiener", **ANALYTIC)
+    assert not first.info["plan_reused"] and again.info["plan_reused"]
+    assert first.info["backprojection"] == "fast-confocal" and "lattice" in first.info[
+        "backprojection_reason"]
+    np.testing.assert_allclose(again.albedo, 2.0 * first.albedo, rtol=1e-4,
+                               atol=1e-5 * float(jnp.abs(first.albedo).max()))
+    p = plan(m, GRID, "gram-wiener", **ANALYTIC)
+    np.testing.assert_allclose(p(m), first.albedo, rtol=1e-5,
+                               atol=1e-6 * float(jnp.abs(first.albedo).max()))
+    # another option, another grid or another geometry: planned anew
+    assert not nj.reconstruct(m, GRID, "gram-wiener", snr=50.0, **ANALYTIC).info["plan_reused"]
+    moved = nj.Measurement(nj.Scan.confocal(_points() + np.array([0.01, 0.0, 0.0])), m.time,
+                           m.data)
+    assert not nj.reconstruct(moved, GRID, "gram-wiener", **ANALYTIC).info["plan_reused"]

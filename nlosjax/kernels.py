@@ -25,6 +25,7 @@ import numpy as np
 from . import _atomic
 from .analytic import analytic_kernel
 from .geometry import Scan, TimeAxis, VolumeGrid
+from .grids import reachable_bins
 from .gram import GramOperator, _snap, depth_power, depth_weight, kernel_shape_for, psf, psf_stack
 from .operators import backproject_data, forward
 from .progress import progress
@@ -32,7 +33,8 @@ from .progress import progress
 __all__ = ["Kernel", "sampled_kernel", "fitted_kernel", "analytic_kernel", "spatial_invariance",
            "cache_dir"]
 
-_CACHE_VERSION = 2  # 2: keys relative to the grid (translations reuse a kernel)
+_CACHE_VERSION = 3  # 2: keys relative to the grid (translations reuse a kernel); 3: t0 as its
+# bin phase and the reachable bins (whole-bin t0 corrections reuse a kernel)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,8 +88,9 @@ def _geometry_key(scan: Scan, time: TimeAxis, grid: VolumeGrid, **options) -> st
     under another world origin (scan and grid translated together) reuses the kernel.
 
     What a PSF depends on: the scan points and normals relative to the grid's corner, the
-    voxel size and shape, the bin width, the time window (``t0`` and the bin count, the paths
-    themselves: translation-invariant) and the options. Lengths are rounded to 1 µm first
+    voxel size and shape, the bin width, the time window (the bin count, ``t0``'s phase within
+    a bin and the bins the grid reaches; the paths themselves are translation-invariant) and
+    the options. Lengths are rounded to 1 µm first
     (translating float coordinates rounds differently; 1 µm is under 10⁻³ of any bin or voxel
     of an NLOS setup). A capture cropped to the bins the grid reaches (``reconstruct`` and
     ``nlosjax.planning`` crop before calibrating) has the same window as the uncropped one.
@@ -108,8 +111,16 @@ def _geometry_key(scan: Scan, time: TimeAxis, grid: VolumeGrid, **options) -> st
     for nrm in (scan.laser_normals, scan.sensor_normals):
         if nrm is not None:  # unit vectors: to 1e-9
             h.update(np.round(np.asarray(nrm, np.float64) * 1e9).astype(np.int64).tobytes())
-    for arr in (time.t0, np.asarray(grid.hi, np.float64) - lo):
-        h.update(um(arr).tobytes())
+    # t0 enters as its phase within a bin and the bins the grid reaches: a window moved by
+    # whole bins (a t0 corrected by k·w, then cropped) gives the same PSFs — measured equal to
+    # 1e-4 on a 32² scan into 32³ — while half a bin of phase moved the kernel by 4.7 %
+    # (in integers: t0 to 1 µm, the bin width to 1 pm, so float32 t0s either side of a bin
+    # edge do not land on a phase of ~0 and ~w)
+    w_pm = int(np.round(np.float64(time.bin_width) * 1e12))
+    phase_pm = (int(np.round(np.float64(time.t0) * 1e6)) * 10**6) % w_pm
+    h.update(str(phase_pm).encode())
+    h.update(np.asarray(reachable_bins(scan, time, grid), np.int64).tobytes())
+    h.update(um(np.asarray(grid.hi, np.float64) - lo).tobytes())
     # the bin width to 1 pm: its error adds up over the bins (10⁴ bins: 10 nm)
     h.update(np.round(np.float64(time.bin_width) * 1e12).astype(np.int64).tobytes())
     h.update(json.dumps(options, sort_keys=True, default=str).encode())

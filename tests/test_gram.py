@@ -220,6 +220,25 @@ def test_kernel_cache_roundtrip(tmp_path):
     np.testing.assert_allclose(k3.values, k1.values)
 
 
+def test_kernel_cache_reuses_a_kernel_for_a_t0_moved_by_whole_bins(tmp_path):
+    from nlosjax.grids import reachable_bins
+
+    def cropped(t0):  # an axis long enough that the grid's reach is inside it either way
+        t = nj.TimeAxis(t0, 0.01, 260)
+        return t.crop(*reachable_bins(SCAN, t, GRID))
+
+    k1 = kernels.sampled_kernel(SCAN, cropped(0.0), GRID, cache=tmp_path)
+    # t0 corrected by 3 bins, then cropped (what reconstruct and the plan do): the same PSFs
+    moved = kernels.sampled_kernel(SCAN, cropped(-0.03), GRID, cache=tmp_path)
+    assert moved.info["cached"] and len(list(tmp_path.glob("*.npz"))) == 1
+    fresh = kernels.sampled_kernel(SCAN, cropped(-0.03), GRID, cache=False)
+    np.testing.assert_allclose(fresh.values, k1.values, rtol=0,
+                               atol=1e-5 * float(np.abs(np.asarray(k1.values)).max()))
+    # a third of a bin moves every path against the bin edges: another kernel
+    third = kernels.sampled_kernel(SCAN, cropped(0.01 / 3), GRID, cache=tmp_path)
+    assert not third.info["cached"] and len(list(tmp_path.glob("*.npz"))) == 2
+
+
 def test_kernel_cache_is_per_dtype(tmp_path):
     """A kernel cached by a float32 run is not served to a float64 run of the same geometry
     (binary fractions: the same numbers in both precisions, so the geometry alone cannot tell

@@ -25,8 +25,8 @@ import numpy as np
 from . import _atomic
 from .analytic import analytic_kernel
 from .geometry import Scan, TimeAxis, VolumeGrid
-from .grids import reachable_bins
 from .gram import GramOperator, _snap, depth_power, depth_weight, kernel_shape_for, psf, psf_stack
+from .grids import reachable_bins
 from .operators import backproject_data, forward
 from .progress import progress
 

@@ -30,6 +30,7 @@ from __future__ import annotations
 import collections
 import functools
 import hashlib
+import os
 import time as _time
 
 import equinox as eqx
@@ -749,7 +750,9 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
     albedo, aux = jax.block_until_ready(
         p.apply_with_info(measurement.data, measurement.time.t0, measurement.scan))
     t_end = _time.perf_counter()
-    info = {**p.info, **_host_values(p, aux), "plan_reused": cached,
+    # the plan's info is shared by every result it gives: copy its nested entries
+    own = {k: dict(v) if isinstance(v, dict) else v for k, v in p.info.items()}
+    info = {**own, **_host_values(p, aux), "plan_reused": cached,
             "time_plan_s": t_plan - t_start, "time_apply_s": t_end - t_plan,
             "time_total_s": t_end - t_start}
     return Reconstruction(albedo=albedo, grid=p.grid, info=info)
@@ -757,8 +760,9 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
 
 # reconstruct keeps its last plans: another call on the same geometry with the same options
 # (a warm call, a second capture of the same setup) applies the compiled program again instead
-# of planning and compiling anew (each plan's apply is its own jitted function)
-_PLAN_CACHE_SIZE = 4
+# of planning and compiling anew (each plan's apply is its own jitted function). Two: a plan
+# holds its kernel spectrum and backprojector (hundreds of MB on a 128³ grid)
+_PLAN_CACHE_SIZE = 2
 _PLANS: collections.OrderedDict = collections.OrderedDict()
 
 
@@ -780,6 +784,9 @@ def _plan_key(measurement, grid, method, backprojection, common, options, wall):
     would read the data themselves (``lambda_rule="plan"``)."""
     if not (_plain(options) and _plain(common)) or options.get("lambda_rule") == "plan":
         return None
+    kopts = options.get("kernel_options") or {}
+    if kopts.get("cache") is False or os.environ.get("NLOSJAX_NO_CACHE"):
+        return None  # asked to calibrate afresh: no plan is reused either
     h = hashlib.sha256()
     scan, time = measurement.scan, measurement.time
     parts = [repr((method, backprojection, sorted(common.items()), sorted(options.items()),

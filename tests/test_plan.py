@@ -297,6 +297,7 @@ def test_reconstruct_is_the_plan_applied_and_reuses_its_plan(capture):
                                atol=1e-6 * float(jnp.abs(first.albedo).max()))
     # another option, another grid or another geometry: planned anew
     assert not nj.reconstruct(m, GRID, "gram-wiener", snr=50.0, **ANALYTIC).info["plan_reused"]
+    assert not nj.reconstruct(m, GRID, "gram-wiener", **NO_CACHE).info["plan_reused"]
     moved = nj.Measurement(nj.Scan.confocal(_points() + np.array([0.01, 0.0, 0.0])), m.time,
                            m.data)
     assert not nj.reconstruct(moved, GRID, "gram-wiener", **ANALYTIC).info["plan_reused"]

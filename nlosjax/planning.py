@@ -16,10 +16,11 @@ under ``jax.jit``, ``jax.grad`` and ``jax.vmap``, and another capture of the sam
 the same compiled program (:meth:`Plan.apply`).
 
 The planned methods are ``bp``, ``fbp``, ``gram-wiener``, ``gram-cg`` (differentiated through
-its solution, not its iterations), ``lct``, ``fk`` and ``phasor``; ``method=None``
-picks ``gram-wiener`` (least squares at about the cost of one backprojection, paper §4). The
-other registered methods (iterative priors, full-operator solves) are planned too but applied
-eagerly (``Plan.pure`` is False): use :func:`nlosjax.reconstruct` for them.
+its solution, not its iterations), ``gram-fista`` and ``gram-admm`` (jit and vmap; their
+derivative raises: ``info["differentiable"]`` is False), ``lct``, ``fk`` and ``phasor``;
+``method=None`` picks ``gram-wiener`` (least squares at about the cost of one backprojection,
+paper §4). The other registered methods (the full-operator solves) are planned too but applied
+eagerly (``Plan.pure`` is False). :func:`reconstruct` is a plan and its apply.
 
 This module sits above the core and the backends (:mod:`nlosjax.baselines`): it chooses the
 backend, the core never does.
@@ -52,7 +53,9 @@ from .reconstruction import (
 
 __all__ = ["Plan", "plan", "reconstruct", "PURE_METHODS", "default_method"]
 
-PURE_METHODS = ("bp", "fbp", "gram-wiener", "gram-cg", "lct", "fk", "phasor")
+PURE_METHODS = ("bp", "fbp", "gram-wiener", "gram-cg", "gram-fista", "gram-admm", "lct", "fk",
+                "phasor")
+PRIOR_METHODS = ("gram-fista", "gram-admm")  # pure for jit and vmap; no derivative yet
 BACKPROJECTIONS = ("auto", "fast-confocal", "voxel")
 
 
@@ -188,6 +191,32 @@ def _apply_gram_cg(cfg, arrays, data, t0, scan_arrays):
     return x, {**aux, **info}
 
 
+@jax.custom_jvp
+def _no_derivative(x):
+    return x
+
+
+@_no_derivative.defjvp
+def _no_derivative_jvp(primals, tangents):
+    raise ValueError(
+        "gram-fista / gram-admm: the plan of an iterative prior solve has no derivative yet "
+        "(its iterations are a while loop and its solution a non-smooth fixed point); jit and "
+        "vmap it, or differentiate gram-wiener / gram-cg (implicit, through the solution)")
+
+
+def _apply_gram_prior(cfg, arrays, data, t0, scan_arrays):
+    from .deconv import wiener
+    from .regularized import solve_regularised
+
+    kind, bcfg, prior, solver, warm = cfg
+    G, b = _gram_rhs(kind, bcfg, arrays, _no_derivative(data), t0, scan_arrays)
+    x0 = None
+    if warm is not None:  # the Wiener solve as the start point
+        x0 = wiener(G, b, _lambda(warm, G, b, arrays))
+    x, sol = solve_regularised(G, b, prior, solver, x0)
+    return x, {"solution": eqx.tree_at(lambda s_: s_.value, sol, None)}
+
+
 def _apply_lct(cfg, arrays, data, t0, scan_arrays):
     from .baselines.lct import _lct_core, source_edges
 
@@ -224,7 +253,8 @@ def _apply_phasor(cfg, arrays, data, t0, scan_arrays):
 
 
 _APPLY = {"bp": _apply_bp, "fbp": _apply_fbp, "gram-wiener": _apply_wiener,
-          "gram-cg": _apply_gram_cg,
+          "gram-cg": _apply_gram_cg, "gram-fista": _apply_gram_prior,
+          "gram-admm": _apply_gram_prior,
           "lct": _apply_lct, "fk": _apply_fk, "phasor": _apply_phasor}
 
 
@@ -484,8 +514,10 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
             cfg = (kind, bcfg, grid, opts["filter"], tuple(sorted(fopts.items())))
         elif method == "gram-wiener":
             cfg = _plan_wiener(kind, bcfg, cropped, grid, opts, arrays, info, lambda_rule)
-        else:
+        elif method == "gram-cg":
             cfg = _plan_gram_cg(kind, bcfg, cropped, grid, opts, arrays, info)
+        else:
+            cfg = _plan_gram_prior(method, kind, bcfg, cropped, grid, opts, arrays, info)
     keep = None
     if wall is not None and wall.found:  # the same bins zeroed in every capture applied
         keep = (np.arange(start, stop)[None, :] >= wall.start[:, None])
@@ -590,6 +622,25 @@ def _plan_gram_cg(kind, bcfg, meas, grid, opts, arrays, info):
     info["solver"] = (f"{opts['solver']} on the Gram operator (its exact adjoint), rtol {rtol}, "
                       f"at most {int(opts['max_steps'])} steps; gradients through the solution")
     return (kind, bcfg, rtol, int(opts["max_steps"]), opts["solver"], warm)
+
+
+def _plan_gram_prior(method, kind, bcfg, meas, grid, opts, arrays, info):
+    from .regularized import prior_solver
+
+    prior, solver = prior_solver(method, opts)
+    G = _plan_kernel(meas, grid, opts, arrays, info)
+    warm = None
+    if opts["warm_start"] is not None:
+        if opts["warm_start"] != "wiener":
+            raise ValueError(f"warm_start: expected None or 'wiener', got "
+                             f"{opts['warm_start']!r}")
+        warm = "gcv" if _is_gcv(opts["snr"]) else "fixed"
+        if warm == "fixed":
+            _fixed_lambda(G, None, opts["snr"], arrays)
+    info["solver"] = (f"{type(solver).__name__} on the Gram operator, rtol {solver.rtol}, at "
+                      f"most {solver.max_steps} steps; jit and vmap, no derivative")
+    info["differentiable"] = False
+    return (kind, bcfg, prior, solver, warm)
 
 
 def _plan_phasor(meas, grid, opts, info):
@@ -809,10 +860,15 @@ def _host_values(p: Plan, aux: dict) -> dict:
     """The apply's diagnostics as ``info`` entries (Python numbers)."""
     from .deconv import _info, lambda_info
 
+    from .regularized import _sol_info
+
     out = {}
     if "lambda" in aux and "lambda" not in p.info:  # a fixed λ is the plan's (host) value
         out.update(lambda_info(p._arrays["G"], float(aux["lambda"])))
-    solver = {k: v for k, v in aux.items() if k not in ("lambda", "warm_start_lambda")}
+    if "solution" in aux:  # the iterative priors: their Solution, less its value
+        out.update(_sol_info(aux["solution"]))
+    solver = {k: v for k, v in aux.items()
+              if k not in ("lambda", "warm_start_lambda", "solution")}
     if solver:
         out.update(_info(solver))
     if "warm_start_lambda" in aux:

@@ -176,17 +176,37 @@ def _gram_regularised(name, solver, meas, grid, falloff, interp, kernel, prior_o
                "backprojection": path, **info}
 
 
+def prior_solver(method: str, opts) -> tuple:
+    """``(prior, solver)`` of ``gram-fista`` / ``gram-admm`` from their options (a mapping
+    with the methods' keywords): the one place both the eager run and the plan build them."""
+    if method == "gram-fista":
+        stepsize = opts["stepsize"]
+        if stepsize not in ("power", "backtracking") and not isinstance(stepsize, int | float):
+            raise ValueError(f"stepsize: expected 'power', 'backtracking' or a number, got "
+                             f"{stepsize!r}")
+        solver = FISTA(rtol=_check_positive("rtol", opts["rtol"]),
+                       max_steps=int(opts["max_steps"]), stepsize=stepsize)
+        tv_iterations = opts["tv_iterations"]
+    elif method == "gram-admm":
+        solver = ADMM(rtol=_check_positive("rtol", opts["rtol"]),
+                      max_steps=int(opts["max_steps"]), mu=_check_positive("mu", opts["mu"]),
+                      adapt=bool(opts["adapt"]))
+        tv_iterations = 1  # ADMM's TV step is exact in its own splitting
+    else:
+        raise ValueError(f"method: expected 'gram-fista' or 'gram-admm', got {method!r}")
+    prior = _prior(opts["nonneg"], opts["l1"], opts["tv"], opts["tv_isotropic"], tv_iterations)
+    return prior, solver
+
+
 @register_method("gram-fista")
 def _gram_fista(meas, grid, *, falloff=False, interp="linear", kernel="sampled", nonneg=True,
                 l1=0.0, tv=0.0, tv_isotropic=True, tv_iterations=30, rtol=1e-4, max_steps=200,
                 stepsize="power", warm_start=None, snr="gcv", fast_bp="auto",
                 kernel_options=None, pair_chunk=None, timer=None):
     """Regularised Gram deconvolution by FISTA (priors on the albedo exactly)."""
-    if stepsize not in ("power", "backtracking") and not isinstance(stepsize, int | float):
-        raise ValueError(f"stepsize: expected 'power', 'backtracking' or a number, got "
-                         f"{stepsize!r}")
-    solver = FISTA(rtol=_check_positive("rtol", rtol), max_steps=int(max_steps),
-                   stepsize=stepsize)
+    _, solver = prior_solver("gram-fista", dict(
+        stepsize=stepsize, rtol=rtol, max_steps=max_steps, tv_iterations=tv_iterations,
+        nonneg=nonneg, l1=l1, tv=tv, tv_isotropic=tv_isotropic))
     return _gram_regularised("gram-fista", solver, meas, grid, falloff, interp, kernel,
                              (nonneg, l1, tv, tv_isotropic, tv_iterations), warm_start, snr,
                              kernel_options, pair_chunk, timer, {"stepsize": stepsize}, fast_bp)
@@ -199,8 +219,9 @@ def _gram_admm(meas, grid, *, falloff=False, interp="linear", kernel="sampled", 
                kernel_options=None, pair_chunk=None, timer=None):
     """Regularised Gram deconvolution by ADMM with the exact Fourier-domain x-update (priors
     act on the depth-weighted albedo ``u = d(z)ρ``; see :class:`nlosjax.solvers.ADMM`)."""
-    solver = ADMM(rtol=_check_positive("rtol", rtol), max_steps=int(max_steps),
-                  mu=_check_positive("mu", mu), adapt=bool(adapt))
+    _, solver = prior_solver("gram-admm", dict(
+        rtol=rtol, max_steps=max_steps, mu=mu, adapt=adapt, nonneg=nonneg, l1=l1, tv=tv,
+        tv_isotropic=tv_isotropic))
     return _gram_regularised("gram-admm", solver, meas, grid, falloff, interp, kernel,
                              (nonneg, l1, tv, tv_isotropic, 1), warm_start, snr,
                              kernel_options, pair_chunk, timer, {"mu": mu, "adapt": adapt},

@@ -57,7 +57,8 @@ def test_jit_and_vmap_equal_the_eager_apply_and_reconstruct(capture, method):
     assert p.pure and p.method == method
     eager = p(m)
     jitted = jax.jit(lambda mm: p(mm))(m)
-    tol = 1e-3 if method == "gram-cg" else 1e-6
+    iterative = method in ("gram-cg", "gram-fista", "gram-admm")
+    tol = 1e-3 if iterative else 1e-6
     np.testing.assert_allclose(jitted, eager, rtol=max(tol, 1e-5),
                                atol=tol * float(jnp.abs(eager).max()))
     # reconstruct (today's path) gives the same volume where it takes the same backprojection
@@ -74,14 +75,14 @@ def test_jit_and_vmap_equal_the_eager_apply_and_reconstruct(capture, method):
     else:
         ref = nj.reconstruct(m, GRID, method, **kw, **_opts(method)).albedo
         # LSMR to rtol 1e-4 in float32: another fusion order moves the iterates by ~1e-4
-        tol = 1e-3 if method == "gram-cg" else 1e-4
+        tol = 1e-3 if iterative else 1e-4
         np.testing.assert_allclose(eager, ref, rtol=tol, atol=tol * float(jnp.abs(ref).max()))
     # vmap over a batch of transients: each item equals its own apply
     batch = jnp.stack([m.data, 0.5 * m.data[::-1] + m.data])
     out = jax.vmap(lambda d: p.apply(d, m.time.t0, m.scan))(batch)
     for i in range(2):
         one = p.apply(batch[i], m.time.t0, m.scan)
-        tol = 1e-3 if method == "gram-cg" else 1e-5
+        tol = 1e-3 if iterative else 1e-5
         np.testing.assert_allclose(out[i], one, rtol=max(tol, 1e-4),
                                    atol=tol * float(jnp.abs(one).max()))
 
@@ -241,7 +242,7 @@ def test_plan_refuses_a_capture_of_other_shapes(capture):
 
 
 def test_methods_without_a_pure_apply_are_planned_eagerly(capture):
-    p = plan(capture, GRID, "gram-fista", max_steps=5, l1=1e-3, **ANALYTIC)
+    p = plan(capture, GRID, "full-fista", max_steps=3, l1=1e-3)
     assert not p.pure and p.info["pure"] is False
     assert p(capture).shape == GRID.shape
     with pytest.raises(ValueError, match="eagerly"):
@@ -281,6 +282,27 @@ def test_nj_plan_stays_the_function_after_its_module_is_imported():
 
     importlib.import_module("nlosjax.planning")
     assert callable(nj.plan) and nj.plan is plan
+
+
+def test_iterative_priors_plan_jit_and_refuse_a_derivative(capture):
+    m = capture
+    opts = dict(max_steps=40, l1=1e-3, **ANALYTIC)
+    p = plan(m, GRID, "gram-fista", **opts)
+    assert p.pure and p.info["differentiable"] is False and "FISTA" in p.info["solver"]
+    r = nj.reconstruct(m, GRID, "gram-fista", **opts)
+    assert r.info["iterations"] >= 1 and isinstance(r.info["converged"], bool)
+    assert len(r.info["objective"]) == r.info["iterations"] and "objective" not in p.info
+    np.testing.assert_allclose(r.albedo, p(m), rtol=1e-5, atol=1e-6 * float(
+        jnp.abs(r.albedo).max()))
+    # the same solve as the stage-by-stage run (the eager path a pair-sharded capture takes)
+    from nlosjax.reconstruction import run_method
+
+    eager = run_method(m, GRID, "gram-fista", **opts)
+    assert eager.info["iterations"] == r.info["iterations"]
+    np.testing.assert_allclose(r.albedo, eager.albedo, rtol=1e-3,
+                               atol=1e-4 * float(jnp.abs(eager.albedo).max()))
+    with pytest.raises(ValueError, match="no derivative"):
+        jax.grad(lambda d: jnp.sum(p.apply(d, m.time.t0, m.scan)))(m.data)
 
 
 def test_reconstruct_is_the_plan_applied_and_reuses_its_plan(capture):

@@ -859,7 +859,6 @@ def _plan_key(measurement, grid, method, backprojection, common, options, wall):
 def _host_values(p: Plan, aux: dict) -> dict:
     """The apply's diagnostics as ``info`` entries (Python numbers)."""
     from .deconv import _info, lambda_info
-
     from .regularized import _sol_info
 
     out = {}

@@ -47,6 +47,7 @@ from .operators import backproject_data
 from .reconstruction import (
     Reconstruction,
     _data_devices,
+    check_measurement,
     default_method,
     run_method,
 )
@@ -75,20 +76,27 @@ def _with_arrays(template: Scan, arrays) -> Scan:
                        is_leaf=lambda x: x is None)
 
 
-@jax.custom_jvp
-def _lattice_is_fixed(points):
-    return points
+def _refusing_derivative(message: str):
+    """The identity, whose derivative (forward or reverse) raises ``ValueError(message)``."""
+
+    @jax.custom_jvp
+    def ident(x):
+        return x
+
+    @ident.defjvp
+    def _jvp(primals, tangents):
+        raise ValueError(message)
+
+    return ident
 
 
-@_lattice_is_fixed.defjvp
-def _lattice_is_fixed_jvp(primals, tangents):
-    raise ValueError(
-        "scan points: this plan's path (fast confocal backprojection, LCT, f-k or the phasor "
-        "RSD) resamples the lattice fixed when planning and has no derivative with respect to "
-        "the scan points; differentiate with respect to the data and t0 only "
-        "(Plan.apply(data, t0, scan) with jax.grad(..., argnums=(0, 1))), or plan with "
-        "backprojection='voxel' (phasor: propagation='backprojection') for the exact "
-        "per-point derivative")
+_lattice_is_fixed = _refusing_derivative(
+    "scan points: this plan's path (fast confocal backprojection, LCT, f-k or the phasor "
+    "RSD) resamples the lattice fixed when planning and has no derivative with respect to "
+    "the scan points; differentiate with respect to the data and t0 only "
+    "(Plan.apply(data, t0, scan) with jax.grad(..., argnums=(0, 1))), or plan with "
+    "backprojection='voxel' (phasor: propagation='backprojection') for the exact "
+    "per-point derivative")
 
 
 def _guard_points(arrays):
@@ -191,17 +199,10 @@ def _apply_gram_cg(cfg, arrays, data, t0, scan_arrays):
     return x, {**aux, **info}
 
 
-@jax.custom_jvp
-def _no_derivative(x):
-    return x
-
-
-@_no_derivative.defjvp
-def _no_derivative_jvp(primals, tangents):
-    raise ValueError(
-        "gram-fista / gram-admm: the plan of an iterative prior solve has no derivative yet "
-        "(its iterations are a while loop and its solution a non-smooth fixed point); jit and "
-        "vmap it, or differentiate gram-wiener / gram-cg (implicit, through the solution)")
+_no_derivative = _refusing_derivative(
+    "gram-fista / gram-admm: the plan of an iterative prior solve has no derivative yet "
+    "(its iterations are a while loop and its solution a non-smooth fixed point); jit and "
+    "vmap it, or differentiate gram-wiener / gram-cg (implicit, through the solution)")
 
 
 def _apply_gram_prior(cfg, arrays, data, t0, scan_arrays):
@@ -752,13 +753,7 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
     ValueError
         For an unknown method or option, or an invalid value.
     """
-    if isinstance(measurement, Reconstruction):
-        raise ValueError("measurement: expected a nlosjax.Measurement (a capture), got a "
-                         "Reconstruction (an albedo volume, e.g. nlosjax.load of a file that "
-                         "nlosjax.save wrote from a reconstruction); load the capture instead")
-    if not isinstance(measurement, Measurement):
-        raise ValueError(
-            f"measurement: expected a nlosjax.Measurement, got {type(measurement).__name__}")
+    check_measurement(measurement)
     common = dict(crop_time=crop_time, max_shape=max_shape, memory_limit=memory_limit,
                   check_memory=check_memory, exclude_wall=exclude_wall,
                   time_binning=time_binning)

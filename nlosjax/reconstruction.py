@@ -257,24 +257,29 @@ def derived_grid(measurement: Measurement, wall, max_shape) -> tuple[VolumeGrid,
     return default_grid(measurement.scan, time, max_shape=max_shape), why
 
 
-def run_method(measurement: Measurement, grid: VolumeGrid | None = None,
-               method: str | None = None,
-               *, crop_time: bool = True, max_shape=(128, 128, 128), memory_limit=None,
-               check_memory: bool = True, exclude_wall: bool = True,
-               time_binning=1, **options) -> Reconstruction:
-    """A registered method run eagerly, stage by stage (each stage timed): what
-    :func:`nlosjax.reconstruct` runs for the methods that have no pure plan (the iterative
-    priors, the full-operator solves) and for captures sharded over pairs. The parameters
-    and the result are :func:`nlosjax.reconstruct`'s.
-    """
+def check_measurement(measurement) -> None:
+    """Raise ``ValueError`` unless ``measurement`` is a capture (a Reconstruction, the usual
+    mistake, gets its own message)."""
     if isinstance(measurement, Reconstruction):
         raise ValueError("measurement: expected a nlosjax.Measurement (a capture), got a "
                          "Reconstruction (an albedo volume, e.g. nlosjax.load of a file that "
                          "nlosjax.save wrote from a reconstruction); load the capture instead")
     if not isinstance(measurement, Measurement):
         raise ValueError(
-            f"measurement: expected a nlosjax.Measurement, got {type(measurement).__name__}"
-        )
+            f"measurement: expected a nlosjax.Measurement, got {type(measurement).__name__}")
+
+
+def run_method(measurement: Measurement, grid: VolumeGrid | None = None,
+               method: str | None = None,
+               *, crop_time: bool = True, max_shape=(128, 128, 128), memory_limit=None,
+               check_memory: bool = True, exclude_wall: bool = True,
+               time_binning=1, **options) -> Reconstruction:
+    """A registered method run eagerly, stage by stage (each stage timed): what
+    :func:`nlosjax.reconstruct` runs for the methods that have no pure plan (the full-operator
+    solves), for ``nmo=True`` and for captures sharded over pairs. The parameters and the
+    result are :func:`nlosjax.reconstruct`'s.
+    """
+    check_measurement(measurement)
     reason = "asked for"
     if method is None:
         method, why = default_method(measurement)

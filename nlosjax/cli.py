@@ -191,10 +191,20 @@ def _reconstruct(args) -> int:
             limit = parse_bytes(args.memory_limit, "--memory-limit")
         except ValueError as exc:
             raise CLIError(str(exc)) from exc
+    binning = args.time_binning
+    if binning != "grid":
+        try:
+            binning = int(binning)
+        except ValueError:
+            binning = None
+        if binning is None or binning < 1:
+            raise CLIError(f"--time-binning: expected a positive integer or 'grid', got "
+                           f"{args.time_binning!r}")
     grid = None if args.grid is None else _grid_from_args(args.grid)
     meas = load_capture(args.input, read)
     res = nj.reconstruct(meas, grid, method=args.method, memory_limit=limit,
-                         check_memory=not args.no_memory_check, **options)
+                         check_memory=not args.no_memory_check,
+                         backprojection=args.backprojection, time_binning=binning, **options)
     albedo = np.asarray(res.albedo)
     # the one reconstruction writer (nlosjax.io.volume): albedo, lo/hi, method, options, info
     write_reconstruction(args.out, res, provenance={"source": str(args.input)})
@@ -248,6 +258,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "estimate exceeds it is refused with exit status 4")
     r.add_argument("--no-memory-check", action="store_true",
                    help="skip the memory estimate and run anyway")
+    r.add_argument("--backprojection", choices=("auto", "fast-confocal", "voxel"),
+                   default="auto",
+                   help="for bp, fbp and the gram-* methods: the fast confocal "
+                        "backprojection where it applies (auto, the default), or the exact "
+                        "voxel-driven one")
+    r.add_argument("--time-binning", default="1", metavar="N|grid",
+                   help="sum N consecutive time bins first (default 1: the bins as "
+                        "measured); 'grid': as many as one voxel step of path spans "
+                        "(faster on finely binned captures, at a cost in accuracy)")
     r.set_defaults(func=_reconstruct)
     for name in PLUGINS:
         try:

@@ -149,3 +149,20 @@ def test_an_incomplete_acquisition_is_a_partial_failure(tmp_path, capsys, monkey
                "--out", str(tmp_path / "a.h5")])
     assert rc == ExitCode.FAILED and (tmp_path / "a.h5").exists()
     assert "nlosjax acquire: error: the scan is incomplete" in capsys.readouterr().err
+
+
+def test_backprojection_and_time_binning_reach_reconstruct(capture, tmp_path, capsys):
+    import json
+
+    out = tmp_path / "v.h5"
+    rc = main(["reconstruct", str(capture), "--method", "bp", "--out", str(out), *GRID_ARGS,
+               "--backprojection", "voxel", "--time-binning", "5"])
+    assert rc == 0
+    with h5py.File(out) as f:
+        info = json.loads(f.attrs["info"])
+    assert info["time_binning"]["factor"] == 5 and info["backprojection"] == "voxel"
+    # a bad value is a usage error found before the capture is read
+    rc = main(["reconstruct", str(tmp_path / "absent.h5"), "--out", str(out),
+               "--time-binning", "fine"])
+    assert rc == ExitCode.USAGE
+    assert "--time-binning: expected a positive integer or 'grid'" in capsys.readouterr().err

@@ -154,30 +154,22 @@ FAST_BP = ("auto", True, False)
 
 def gram_backprojection(meas: Measurement, grid: VolumeGrid, *, falloff, interp, pair_chunk,
                         fast="auto", timer=None):
-    """The right-hand side ``ρ_bp`` of the gram-* methods, and which path computed it.
+    """The right-hand side ``ρ_bp`` of the gram-* methods' stage-by-stage run, and which path
+    computed it: the exact voxel-driven backprojection (sharded over pairs when the data
+    are).
 
-    ``fast="auto"`` uses the O(n³ log n) confocal backprojection of ``nlosjax.baselines``
-    (exact up to resampling, ≤ 1 %) when it applies — confocal scan on a planar wall, regular
-    grid, the alternative backprojection (``falloff=False``) — and the exact voxel-driven
-    operator otherwise; ``fast=True`` insists (error if it does not apply), ``False`` never.
-    Returns ``(volume, path)`` with ``path`` ``"fast-confocal"`` or ``"voxel"``.
+    The O(n³ log n) confocal backprojection is a backend that :func:`nlosjax.plan` chooses
+    (and :func:`nlosjax.reconstruct`, which plans the gram-* methods); the core does not reach
+    for it. ``fast="auto"`` and ``False`` take the voxel-driven path here; ``fast=True``
+    raises, naming the plan. Returns ``(volume, "voxel")``.
     """
     if fast not in FAST_BP:
         raise ValueError(f"fast_bp: expected 'auto', True or False, got {fast!r}")
-    use = False
-    if fast is not False and not falloff:
-        try:
-            from .baselines import fast_backprojection_applies, fast_confocal_backproject
-        except ImportError:
-            fast_backprojection_applies = None
-        if fast_backprojection_applies is not None:
-            use = bool(fast_backprojection_applies(meas.scan, grid))
-    if fast is True and not use:
-        raise ValueError("fast_bp: the fast confocal backprojection needs a confocal scan on a "
-                         "planar wall, a regular grid and falloff=False")
-    if use:
-        return timer("backprojection", fast_confocal_backproject, meas, grid, falloff=False,
-                     interp=interp), "fast-confocal"
+    if fast is True:
+        raise ValueError("fast_bp=True: the fast confocal backprojection is chosen by "
+                         "nlosjax.plan (nlosjax.reconstruct plans the gram-* methods); this "
+                         "stage-by-stage run (pair-sharded captures) takes the voxel-driven "
+                         "one")
     return timer("backprojection", backproject, meas, grid, falloff=falloff, interp=interp,
                  pair_chunk=pair_chunk), "voxel"
 

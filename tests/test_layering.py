@@ -20,7 +20,7 @@ EDGES = {"io", "simulate", "device", "config", "cli", "__main__"}
 BACKENDS = {"baselines", "distributed"}
 PLANNERS = {"planning"}
 # (core module, backend package) pairs that exist today (function-level imports)
-BACKEND_HOOKS = {("gram", "baselines"), ("deconv", "baselines"), ("deconv", "distributed"),
+BACKEND_HOOKS = {("gram", "baselines"), ("deconv", "distributed"),
                  ("operators", "distributed"),
                  # the memory budget sizes the fast confocal path and LCT/f-k without building
                  # them; it belongs to the plan once there is one

@@ -286,7 +286,7 @@ def test_nj_plan_stays_the_function_after_its_module_is_imported():
 
 def test_iterative_priors_plan_jit_and_refuse_a_derivative(capture):
     m = capture
-    opts = dict(max_steps=40, l1=1e-3, **ANALYTIC)
+    opts = dict(max_steps=40, l1=1e-3, fast_bp=False, **ANALYTIC)  # the eager run's path
     p = plan(m, GRID, "gram-fista", **opts)
     assert p.pure and p.info["differentiable"] is False and "FISTA" in p.info["solver"]
     r = nj.reconstruct(m, GRID, "gram-fista", **opts)

@@ -56,7 +56,6 @@ __all__ = ["Plan", "plan", "reconstruct", "PURE_METHODS", "default_method"]
 
 PURE_METHODS = ("bp", "fbp", "gram-wiener", "gram-cg", "gram-fista", "gram-admm", "lct", "fk",
                 "phasor")
-PRIOR_METHODS = ("gram-fista", "gram-admm")  # pure for jit and vmap; no derivative yet
 BACKPROJECTIONS = ("auto", "fast-confocal", "voxel")
 
 
@@ -610,16 +609,26 @@ def _plan_kernel(meas, grid, opts, arrays, info):
     return G
 
 
+def _warm_start_rule(G, opts, arrays):
+    """How the apply starts an iterative gram-* solve: ``None`` (from zero), or the Wiener
+    solve with ``λ`` by GCV inside the apply (``"gcv"``) or fixed by ``snr`` (``"fixed"``,
+    stored in ``arrays``)."""
+    if opts["warm_start"] not in (None, "wiener"):
+        raise ValueError(f"warm_start: expected None or 'wiener', got {opts['warm_start']!r}")
+    if opts["warm_start"] is None:
+        return None
+    if _is_gcv(opts["snr"]):
+        return "gcv"
+    _fixed_lambda(G, None, opts["snr"], arrays)
+    return "fixed"
+
+
 def _plan_gram_cg(kind, bcfg, meas, grid, opts, arrays, info):
     from .deconv import check_cg_options
 
     rtol = check_cg_options(opts["rtol"], opts["solver"], opts["warm_start"])
     G = _plan_kernel(meas, grid, opts, arrays, info)
-    warm = None
-    if opts["warm_start"] == "wiener":
-        warm = "gcv" if _is_gcv(opts["snr"]) else "fixed"
-        if warm == "fixed":
-            _fixed_lambda(G, None, opts["snr"], arrays)
+    warm = _warm_start_rule(G, opts, arrays)
     info["solver"] = (f"{opts['solver']} on the Gram operator (its exact adjoint), rtol {rtol}, "
                       f"at most {int(opts['max_steps'])} steps; gradients through the solution")
     return (kind, bcfg, rtol, int(opts["max_steps"]), opts["solver"], warm)
@@ -630,14 +639,7 @@ def _plan_gram_prior(method, kind, bcfg, meas, grid, opts, arrays, info):
 
     prior, solver = prior_solver(method, opts)
     G = _plan_kernel(meas, grid, opts, arrays, info)
-    warm = None
-    if opts["warm_start"] is not None:
-        if opts["warm_start"] != "wiener":
-            raise ValueError(f"warm_start: expected None or 'wiener', got "
-                             f"{opts['warm_start']!r}")
-        warm = "gcv" if _is_gcv(opts["snr"]) else "fixed"
-        if warm == "fixed":
-            _fixed_lambda(G, None, opts["snr"], arrays)
+    warm = _warm_start_rule(G, opts, arrays)
     info["solver"] = (f"{type(solver).__name__} on the Gram operator, rtol {solver.rtol}, at "
                       f"most {solver.max_steps} steps; jit and vmap, no derivative")
     info["differentiable"] = False

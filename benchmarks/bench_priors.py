@@ -1,11 +1,13 @@
-"""Priors at little extra cost (issue 6; the paper's Fig. 6 setting).
+"""Priors that help by default, at the paper's cost (issue 15; the paper's Fig. 6 setting).
 
-1. Noisy simulations (the procedural S, confocal, several photon budgets): MIP depth errors,
-   IoU, iterations and time for no prior (gram-cg), each prior alone (non-negativity, L1, TV)
-   and all together, with FISTA and ADMM.
+1. Noisy simulations (the procedural S and the bunny mesh; confocal 32² and 5-D 8²×8² scans;
+   10⁴, 10⁵, 10⁶ photons): MIP depth RMSE, IoU and time of gram-wiener, gram-cg and the priors
+   with their defaults (gram-admm, gram-fista), against one voxel-driven backprojection of the
+   same capture; and the Tikhonov weight's rule (GCV) against the supervised optimum of a
+   λ sweep of gram-admm (ratio printed).
 2. Real confocal data (data_s_u.mat with the reference preprocessing, toy_transient.mat): time,
-   iterations and the cost of one iteration against one backprojection; MIP images written to
-   ``--out``.
+   iterations and the cost of one iteration against one backprojection for no prior, each
+   prior alone and all together; MIP images written to ``--out``.
 
 Run:  python benchmarks/bench_priors.py [--quick] [--out DIR]
 """
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -27,54 +30,113 @@ from nlosjax.simulate.scenes import Scene, letter_s
 DATA = Path(os.environ.get("NLOSJAX_DATA", Path(__file__).resolve().parents[2] / "shared" /
                            "data"))
 
+# the Fig. 6/7 comparison on the real captures: weights in the priors' relative units
+# (nlosjax.wiener_priors: relative to the unit Tikhonov term at the Wiener solution's peak)
 PRIORS = [
+    ("gram-wiener", "gram-wiener", {}),
     ("none (gram-cg)", "gram-cg", {"max_steps": 30}),
-    ("nonneg", "gram-fista", {}),
-    ("nonneg+L1", "gram-fista", {"l1": 2e-3}),
-    ("nonneg+TV", "gram-fista", {"tv": 2e-4}),
-    ("all (FISTA)", "gram-fista", {"l1": 2e-3, "tv": 2e-4}),
-    ("all (ADMM)", "gram-admm", {"l1": 2e-3, "tv": 2e-4, "max_steps": 300}),
+    ("nonneg (default)", "gram-admm", {}),
+    ("nonneg+L1", "gram-admm", {"l1": 0.1}),
+    ("nonneg+TV", "gram-admm", {"tv": 0.1}),
+    ("all (ADMM)", "gram-admm", {"l1": 0.1, "tv": 0.1}),
+    ("all (FISTA)", "gram-fista", {"l1": 0.1, "tv": 0.1}),
 ]
 
 
 def row(label, r, bp_s, s=None):
     i = r.info
     n = i.get("iterations", "")
-    # a planned method (gram-cg) runs as one program: its apply time stands for both
     dec = i.get("time_deconvolution_s", i.get("time_apply_s", 0.0))
     per = dec / n if n else float("nan")
-    txt = (f"{label:<16}{i.get('time_backprojection_s', 0.0):>8.3f}{dec:>9.3f}{str(n):>7}"
-           f"{per * 1e3:>10.2f}{per / bp_s * 100 if n else float('nan'):>10.2f}")
+    txt = (f"{label:<18}{dec:>9.3f}{str(n):>7}{per * 1e3:>10.2f}"
+           f"{per / bp_s * 100 if n else float('nan'):>10.2f}{dec / bp_s:>9.2f}")
     if s is not None:
-        txt += (f"{s['depth_mean'] * 1e3:>9.2f}{s['depth_median'] * 1e3:>9.2f}"
-                f"{s['depth_rmse'] * 1e3:>9.2f}{s['iou']:>6.2f}")
+        txt += f"{s['depth_rmse'] * 1e3:>9.2f}{s['iou']:>6.3f}"
     return txt
 
 
-HEAD = (f"{'prior':<16}{'bp s':>8}{'deconv s':>9}{'iters':>7}{'ms/iter':>10}{'%bp/iter':>10}")
+HEAD = f"{'method':<18}{'time s':>9}{'iters':>7}{'ms/iter':>10}{'%bp/iter':>10}{'× bp':>9}"
+
+
+def _scene(name):
+    if name == "S":
+        return Scene.from_parts((letter_s((0.0, 0.0, 0.35), 0.22), 1.0), name="S")
+    from nlosjax.simulate.scenes import load_mesh, place_mesh
+
+    path = DATA / "meshes" / "bun_zipper_res4.ply"
+    if not path.exists():
+        return None
+    mesh = place_mesh(load_mesh(path), center=(0.0, 0.0, 0.35), size=0.22,
+                      rotation=(0.0, 180.0, 0.0))
+    return Scene.from_parts((mesh, 1.0), name="bunny")
+
+
+def _setup(kind, quick):
+    if kind == "confocal":
+        n = 24 if quick else 32
+        scan = nj.Scan.confocal(nj.Scan.grid((0, 0), 0.5, (n, n)), grid_shape=(n, n))
+        grid = nj.VolumeGrid([-0.15, -0.15, 0.25], [0.15, 0.15, 0.45], (32, 32, 24))
+    else:
+        n = 6 if quick else 8
+        wall = nj.Scan.grid((0, 0), 0.5, (n, n))
+        scan = nj.Scan.exhaustive(wall, wall, grid_shape=(n, n, n, n))
+        grid = nj.VolumeGrid([-0.15, -0.15, 0.25], [0.15, 0.15, 0.45], (24, 24, 16))
+    return scan, nj.TimeAxis(0.0, 0.0048, 300), grid
+
+
+def _timed(meas, grid, method, **opts):
+    nj.reconstruct(meas, grid, method=method, **opts)  # compile + kernel cache
+    t = time.perf_counter()
+    r = nj.reconstruct(meas, grid, method=method, **opts)
+    return r, time.perf_counter() - t
 
 
 def simulations(quick):
-    n = 32 if quick else 48
-    scan = nj.Scan.confocal(nj.Scan.grid((0, 0), 0.5, (n, n)), grid_shape=(n, n))
-    t = nj.TimeAxis(0.0, 0.0048, 300)
-    grid = nj.VolumeGrid([-0.15, -0.15, 0.25], [0.15, 0.15, 0.45], (32, 32, 24) if quick
-                         else (48, 48, 32))
-    sc = Scene.from_parts((letter_s((0.0, 0.0, 0.35), 0.22), 1.0), name="S")
-    gt_depth, mask = sc.depth_map(grid)
-    for photons in ((1e5, 1e7) if quick else (1e5, 1e6, 1e7)):
-        meas = simulate_measurement(scan, t, sc, 40_000, seed=1,
-                                    noise=SpadNoise(photons=photons, dark=0.05, ambient=0.05,
-                                                    jitter_sigma=0.004))
-        print(f"\n== simulated S, confocal {n}x{n}, grid {grid.shape}, {photons:.0e} photons")
-        print(HEAD + f"{'mean mm':>9}{'med mm':>9}{'rmse mm':>9}{'IoU':>6}")
-        bp_s = None
-        for label, method, opts in PRIORS:
-            nj.reconstruct(meas, grid, method=method, **opts)  # compile + kernel cache
-            r = nj.reconstruct(meas, grid, method=method, **opts)
-            bp_s = bp_s or r.info.get("time_backprojection_s", r.info.get("time_apply_s"))
-            s = metrics.score(np.asarray(r.albedo, np.float64), grid, gt_depth, mask)
-            print(row(label, r, bp_s, s))
+    lam_ratios = []
+    for kind in ("confocal", "5d"):
+        scan, t, grid = _setup(kind, quick)
+        for name in ("S", "bunny"):
+            sc = _scene(name)
+            if sc is None:
+                continue
+            gt_depth, mask = sc.depth_map(grid)
+            for photons in ((1e4, 1e6) if quick else (1e4, 1e5, 1e6)):
+                meas = simulate_measurement(scan, t, sc, 40_000, seed=1,
+                                            noise=SpadNoise(photons=photons, dark=0.05,
+                                                            ambient=0.05, jitter_sigma=0.004))
+                nj.backproject(meas, grid).block_until_ready()
+                t0 = time.perf_counter()
+                nj.backproject(meas, grid).block_until_ready()  # the voxel-driven gather
+                bp_s = time.perf_counter() - t0
+                print(f"\n== {name}, {kind} {scan.n_pairs} pairs, grid {grid.shape}, "
+                      f"{photons:.0e} photons; one voxel backprojection {bp_s:.3f} s")
+                print(HEAD + f"{'rmse mm':>9}{'IoU':>6}")
+                for label, method, opts in (("gram-wiener", "gram-wiener", {}),
+                                            ("gram-cg", "gram-cg", {}),
+                                            ("gram-admm", "gram-admm", {}),
+                                            ("gram-fista", "gram-fista", {})):
+                    r, dt = _timed(meas, grid, method, **opts)
+                    r.info["time_apply_s"] = dt
+                    s = metrics.score(np.asarray(r.albedo, np.float64), grid, gt_depth, mask)
+                    print(row(label, r, bp_s, s), flush=True)
+                    if method == "gram-admm":
+                        lam = r.info["lambda"]
+                # the supervised optimum of the Tikhonov weight (ground truth in hand)
+                best = None
+                for f in (0.1, 0.3, 1.0, 3.0, 10.0, 30.0):
+                    r, _ = _timed(meas, grid, "gram-admm", snr=1.0 / (lam * f))
+                    s = metrics.score(np.asarray(r.albedo, np.float64), grid, gt_depth, mask)
+                    key = (s["iou"], -s["depth_rmse"])
+                    print(f"    λ = {lam * f:.2e} (×{f:<4}) rmse {s['depth_rmse'] * 1e3:6.2f} "
+                          f"IoU {s['iou']:.3f}")
+                    if best is None or key > best[0]:
+                        best = (key, f)
+                lam_ratios.append(best[1])
+                print(f"  supervised optimum λ = {best[1]}× GCV's")
+    if lam_ratios:
+        r = np.array(lam_ratios)
+        print(f"\nGCV λ / supervised optimum: within 3× in {np.sum((r >= 1 / 3) & (r <= 3))} "
+              f"of {len(r)} cases (optimum / GCV: {sorted(r.tolist())})")
 
 
 def real(quick, out):
@@ -92,15 +154,19 @@ def real(quick, out):
 
         cases.append(("toy", read_conv_nlos(toy), paper_grid(toy)))
     for name, m, grid in cases:
-        print(f"\n== {name}: {m.scan.n_pairs} pairs, {m.time.n_bins} bins, grid {grid.shape}")
+        nj.backproject(m, grid).block_until_ready()
+        t0 = time.perf_counter()
+        nj.backproject(m, grid).block_until_ready()
+        bp_s = time.perf_counter() - t0
+        print(f"\n== {name}: {m.scan.n_pairs} pairs, {m.time.n_bins} bins, grid {grid.shape}; "
+              f"one voxel backprojection {bp_s:.2f} s")
         print(HEAD)
-        bp_s = None
         mips = {}
-        for label, method, opts in PRIORS:
-            nj.reconstruct(m, grid, method=method, **opts)
-            r = nj.reconstruct(m, grid, method=method, **opts)
-            bp_s = bp_s or r.info.get("time_backprojection_s", r.info.get("time_apply_s"))
-            print(row(label, r, bp_s))
+        for label, method, opts in [("bp", "bp", {}), ("lct", "lct", {}), ("fk", "fk", {})
+                                    ] + PRIORS:
+            r, dt = _timed(m, grid, method, **opts)
+            r.info["time_apply_s"] = dt
+            print(row(label, r, bp_s), flush=True)
             mips[label] = np.asarray(r.albedo).max(axis=2)
         if out is not None:
             import matplotlib

@@ -205,16 +205,14 @@ _no_derivative = _refusing_derivative(
 
 
 def _apply_gram_prior(cfg, arrays, data, t0, scan_arrays):
-    from .deconv import wiener
-    from .regularized import solve_regularised
+    from .regularized import solve_prior_problem
 
-    kind, bcfg, prior, solver, warm = cfg
+    kind, bcfg, prior, solver, rule, factor, boundary, taper, warm = cfg
     G, b = _gram_rhs(kind, bcfg, arrays, _no_derivative(data), t0, scan_arrays)
-    x0 = None
-    if warm is not None:  # the Wiener solve as the start point
-        x0 = wiener(G, b, _lambda(warm, G, b, arrays))
-    x, sol = solve_regularised(G, b, prior, solver, x0)
-    return x, {"solution": eqx.tree_at(lambda s_: s_.value, sol, None)}
+    lam = _lambda(rule, G, b, arrays) * factor
+    x, sol = solve_prior_problem(G, b, lam, prior, solver, boundary=boundary, taper=taper,
+                                 warm_start=warm)
+    return x, {"lambda": lam, "solution": eqx.tree_at(lambda s_: s_.value, sol, None)}
 
 
 def _apply_lct(cfg, arrays, data, t0, scan_arrays):
@@ -517,7 +515,8 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
         elif method == "gram-cg":
             cfg = _plan_gram_cg(kind, bcfg, cropped, grid, opts, arrays, info)
         else:
-            cfg = _plan_gram_prior(method, kind, bcfg, cropped, grid, opts, arrays, info)
+            cfg = _plan_gram_prior(method, kind, bcfg, cropped, grid, opts, arrays, info,
+                                   lambda_rule)
     keep = None
     if wall is not None and wall.found:  # the same bins zeroed in every capture applied
         keep = (np.arange(start, stop)[None, :] >= wall.start[:, None])
@@ -557,17 +556,27 @@ def _plan_backprojection(kind, meas, grid, opts, arrays, dt):
 
 def _plan_wiener(kind, bcfg, meas, grid, opts, arrays, info, lambda_rule):
     """``meas``: the capture cropped to the plan's bins."""
-    from .deconv import check_wiener_options, lambda_info
+    from .deconv import check_wiener_options
 
     boundary = opts["boundary"]
     check_wiener_options(boundary, opts["taper"])
+    G = _plan_kernel(meas, grid, opts, arrays, info)
+    rule = _plan_lambda(G, kind, bcfg, meas, opts, arrays, info, lambda_rule)
+    return (kind, bcfg, rule, boundary, opts["taper"])
+
+
+def _plan_lambda(G, kind, bcfg, meas, opts, arrays, info, lambda_rule) -> str:
+    """The Wiener ``λ``'s rule for the apply: ``"gcv"`` (GCV on each capture's
+    backprojection, inside the apply) or ``"fixed"`` (``1/snr``, or GCV once on the planning
+    capture with ``lambda_rule="plan"``; stored in ``arrays``). Says which in ``info``."""
+    from .deconv import lambda_info
+
     if lambda_rule not in (None, "apply", "plan"):
         raise ValueError(f"lambda_rule: expected 'apply' or 'plan', got {lambda_rule!r}")
-    G = _plan_kernel(meas, grid, opts, arrays, info)
     gcv = _is_gcv(opts["snr"])
     if gcv and lambda_rule != "plan":
         info["lambda_rule"] = "gcv on each capture's backprojection, inside the apply"
-        return (kind, bcfg, "gcv", boundary, opts["taper"])
+        return "gcv"
     b = None
     if gcv:
         full = jax.jit(functools.partial(_gram_rhs, kind, bcfg))
@@ -575,7 +584,7 @@ def _plan_wiener(kind, bcfg, meas, grid, opts, arrays, info, lambda_rule):
     lam = _fixed_lambda(G, b, opts["snr"], arrays)
     info["lambda_rule"] = "gcv on the planning capture, fixed" if gcv else "1/snr, fixed"
     info.update(lambda_info(G, lam))
-    return (kind, bcfg, "fixed", boundary, opts["taper"])
+    return "fixed"
 
 
 def _is_gcv(snr) -> bool:
@@ -634,16 +643,23 @@ def _plan_gram_cg(kind, bcfg, meas, grid, opts, arrays, info):
     return (kind, bcfg, rtol, int(opts["max_steps"]), opts["solver"], warm)
 
 
-def _plan_gram_prior(method, kind, bcfg, meas, grid, opts, arrays, info):
-    from .regularized import prior_solver
+def _plan_gram_prior(method, kind, bcfg, meas, grid, opts, arrays, info, lambda_rule):
+    from .regularized import lambda_factor, prior_solver, weights_of
 
     prior, solver = prior_solver(method, opts)
     G = _plan_kernel(meas, grid, opts, arrays, info)
-    warm = _warm_start_rule(G, opts, arrays)
-    info["solver"] = (f"{type(solver).__name__} on the Gram operator, rtol {solver.rtol}, at "
-                      f"most {solver.max_steps} steps; jit and vmap, no derivative")
+    rule = _plan_lambda(G, kind, bcfg, meas, opts, arrays, info, lambda_rule)
+    info["weights"] = weights_of(opts)
+    info["solver"] = (f"{type(solver).__name__} on the Wiener problem with priors, from "
+                      f"{'the Wiener solution' if opts['warm_start'] else 'zero'}, rtol "
+                      f"{solver.rtol}, at most {solver.max_steps} steps; jit and vmap, no "
+                      f"derivative")
     info["differentiable"] = False
-    return (kind, bcfg, prior, solver, warm)
+    factor = lambda_factor(opts)
+    if factor != 1.0:
+        info["lambda_rule"] = f"{factor:g} × " + info["lambda_rule"]
+    return (kind, bcfg, prior, solver, rule, factor, opts["boundary"], float(opts["taper"]),
+            opts["warm_start"])
 
 
 def _plan_phasor(meas, grid, opts, info):
@@ -859,7 +875,8 @@ def _host_values(p: Plan, aux: dict) -> dict:
     from .regularized import _sol_info
 
     out = {}
-    if "lambda" in aux and "lambda" not in p.info:  # a fixed λ is the plan's (host) value
+    # a fixed Wiener λ is the plan's (host) value; the priors' λ is scaled in the apply
+    if "lambda" in aux and ("lambda" not in p.info or "solution" in aux):
         out.update(lambda_info(p._arrays["G"], float(aux["lambda"])))
     if "solution" in aux:  # the iterative priors: their Solution, less its value
         out.update(_sol_info(aux["solution"]))

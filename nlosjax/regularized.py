@@ -1,15 +1,17 @@
 """Regularised reconstruction methods (paper P3) for :func:`nlosjax.reconstruct`.
 
-* ``gram-fista`` / ``gram-admm``: one backprojection, then ``min ½‖ρ_bp − Gρ‖² + Γ(ρ)`` with
-  the Gram convolution — every iteration costs FFTs, never a backprojection;
+* ``gram-fista`` / ``gram-admm``: one backprojection, then the Wiener problem with priors
+  (:mod:`nlosjax.wiener_priors`), from the Wiener solution — every iteration costs one FFT
+  pair, never a backprojection;
 * ``full-fista``: the same priors on the full operator, ``min ½‖i − Aρ‖² + Γ(ρ)`` (the slow
   reference: a forward model and a backprojection per iteration);
 * ``full-poisson``: the photon-count data term ``Σ (Aρ + dark) − i·log(Aρ + dark)`` with dark
   counts, non-negativity and an optional L1 term, by EM (:class:`~nlosjax.solvers.MLEM`).
 
-Prior weights are for the problem normalised so that ``max |b| = 1`` and ``‖G‖ = 1`` (``b``
-the right-hand side, ``G`` the operator), so the same ``l1=0.01`` means the same thing on any
-capture; ``info["objective"]`` is in those units too.
+``full-fista``'s prior weights are for the problem normalised so that ``max |b| = 1`` and
+``‖G‖ = 1`` (``b`` the right-hand side, ``G`` the operator); ``gram-fista`` / ``gram-admm``'s
+are relative to the unit Tikhonov term at the Wiener solution's peak. Either way the same
+``l1=0.01`` means the same thing on any capture; ``info["objective"]`` is in those units.
 """
 
 from __future__ import annotations
@@ -20,11 +22,11 @@ import jax.numpy as jnp
 
 from .deconv import (
     _check_positive,
+    check_wiener_options,
     full_operators,
     gram_backprojection,
     gram_kernel,
     pair_mesh,
-    wiener,
     wiener_lambda,
 )
 from .geometry import Scan, TimeAxis, VolumeGrid
@@ -32,8 +34,10 @@ from .gram import GramOperator
 from .priors import make_prior
 from .reconstruction import register_method
 from .solvers import ADMM, FISTA, MLEM, LeastSquares, power_iteration, solve
+from .wiener_priors import WienerPriorProblem
 
-__all__ = ["FullOperator", "PoissonProblem", "normalised_problem", "solve_regularised"]
+__all__ = ["FullOperator", "PoissonProblem", "normalised_problem", "solve_regularised",
+           "solve_prior_problem", "prior_solver"]
 
 
 class FullOperator(eqx.Module):
@@ -140,42 +144,6 @@ def _sol_info(sol):
             "objective": [float(v) for v in hist[:n]]}
 
 
-def _gram_setup(meas, grid, falloff, interp, kernel, kernel_options, pair_chunk, timer,
-                fast_bp="auto"):
-    bp, path = gram_backprojection(meas, grid, falloff=falloff, interp=interp,
-                                   pair_chunk=pair_chunk, fast=fast_bp, timer=timer)
-    k = timer("kernel", gram_kernel, meas, grid, kernel, falloff=falloff, interp=interp,
-              kernel_options=kernel_options, pair_chunk=pair_chunk)
-    G = k.operator(grid, dtype=bp.dtype)
-    return bp.astype(G.kernel_hat.real.dtype), G, k, path
-
-
-def _warm(G, b, warm_start, snr, timer):
-    if warm_start is None:
-        return None
-    if warm_start != "wiener":
-        raise ValueError(f"warm_start: expected None or 'wiener', got {warm_start!r}")
-    return timer("warm_start", wiener, G, b, wiener_lambda(G, b, snr, timer))
-
-
-def _gram_regularised(name, solver, meas, grid, falloff, interp, kernel, prior_opts, warm_start,
-                      snr, kernel_options, pair_chunk, timer, extra, fast_bp):
-    prior = _prior(*prior_opts)
-    b, G, k, path = _gram_setup(meas, grid, falloff, interp, kernel, kernel_options, pair_chunk,
-                                timer, fast_bp)
-    x0 = _warm(G, b, warm_start, snr, timer)
-    x, sol = timer("deconvolution", _solve_regularised, G, b, prior, solver, x0)
-    info = _sol_info(sol)
-    info["time_per_iteration_s"] = timer.times["time_deconvolution_s"] / max(info["iterations"], 1)
-    nonneg, l1, tv, tv_isotropic, tv_iterations = prior_opts
-    return x, {"options": dict(falloff=falloff, interp=interp, kernel=k.method, nonneg=nonneg,
-                               l1=l1, tv=tv, tv_isotropic=tv_isotropic,
-                               tv_iterations=tv_iterations, rtol=solver.rtol,
-                               max_steps=solver.max_steps, warm_start=warm_start,
-                               fast_bp=fast_bp, **extra),
-               "backprojection": path, **info}
-
-
 def prior_solver(method: str, opts) -> tuple:
     """``(prior, solver)`` of ``gram-fista`` / ``gram-admm`` from their options (a mapping
     with the methods' keywords): the one place both the eager run and the plan build them."""
@@ -194,38 +162,142 @@ def prior_solver(method: str, opts) -> tuple:
         tv_iterations = 1  # ADMM's TV step is exact in its own splitting
     else:
         raise ValueError(f"method: expected 'gram-fista' or 'gram-admm', got {method!r}")
+    if opts["warm_start"] not in (None, "wiener"):
+        raise ValueError(f"warm_start: expected None or 'wiener', got {opts['warm_start']!r}")
+    check_wiener_options(opts["boundary"], opts["taper"])
     prior = _prior(opts["nonneg"], opts["l1"], opts["tv"], opts["tv_isotropic"], tv_iterations)
     return prior, solver
+
+
+def solve_prior_problem(G: GramOperator, b, lam, prior, solver, *, boundary="edge", taper=0.5,
+                        warm_start="wiener"):
+    """``(ρ, solution)``: ``gram-fista`` / ``gram-admm``'s solve of the Wiener problem with
+    priors (:class:`~nlosjax.wiener_priors.WienerPriorProblem`), from its Wiener solution
+    (``warm_start="wiener"``) or from zero (``None``). Pure: the eager run and the plan's
+    apply both call it."""
+    problem = WienerPriorProblem.from_gram(G, b, lam, prior, boundary=boundary, taper=taper)
+    x0 = problem.wiener() if warm_start == "wiener" else None
+    sol = solve(solver, problem, x0)
+    return problem.albedo(sol.value), sol
+
+
+_solve_prior_problem = jax.jit(solve_prior_problem,
+                               static_argnames=("boundary", "taper", "warm_start"))
+
+
+#: The priors' Tikhonov weight is this many times GCV's λ by default: 1, gram-wiener's own λ
+#: (the priors then refine gram-wiener's solution). Measured (``benchmarks/bench_priors.py``,
+#: 2 cores): the supervised optimum of a λ sweep of gram-admm sat at 10–30× GCV's λ on 10 of
+#: 12 noisy simulations (S and bunny, confocal 32² and 5-D 8²×8², 10⁴–10⁶ photons) and at
+#: 0.3–1× on the other two, but at ≤ 0.1× on a 16² confocal S (3 photon budgets) and below 1×
+#: on the demo scene: no fixed factor is within 3× of the optimum on all of them, so the
+#: default stays GCV's and the factor is an option.
+GCV_SCALE = 1.0
+
+
+def lambda_factor(opts) -> float:
+    """The factor on the λ that ``snr``'s rule gives: ``gcv_scale`` with ``snr="gcv"``, else 1
+    (``λ = 1/snr`` exactly)."""
+    if not (isinstance(opts["snr"], str) and opts["snr"] == "gcv"):
+        return 1.0
+    return _check_positive("gcv_scale", opts["gcv_scale"])
+
+
+def weights_of(opts) -> dict:
+    """What ``info["weights"]`` says of the priors' weights (``opts``: the method's options)."""
+    return {"nonneg": bool(opts["nonneg"]), "l1": float(opts["l1"]), "tv": float(opts["tv"]),
+            "gcv_scale": lambda_factor(opts),
+            "why": "the Tikhonov weight lambda: gcv_scale x GCV's lambda on the "
+                   "backprojection (snr='gcv', gram-wiener's rule) or 1/snr; "
+                   "l1 and tv as given, relative to the unit Tikhonov term at the Wiener "
+                   "solution's peak (nlosjax.wiener_priors)"}
+
+
+def _gram_regularised(method, meas, grid, opts, timer):
+    prior, solver = prior_solver(method, opts)
+    b, path = gram_backprojection(meas, grid, falloff=opts["falloff"], interp=opts["interp"],
+                                  pair_chunk=opts["pair_chunk"], fast=opts["fast_bp"],
+                                  timer=timer)
+    k = timer("kernel", gram_kernel, meas, grid, opts["kernel"], falloff=opts["falloff"],
+              interp=opts["interp"], kernel_options=opts["kernel_options"],
+              pair_chunk=opts["pair_chunk"])
+    G = k.operator(grid, dtype=b.dtype)
+    b = b.astype(G.kernel_hat.real.dtype)
+    snr = opts["snr"]
+    lam = wiener_lambda(G, b, snr, timer) * lambda_factor(opts)
+    x, sol = timer("deconvolution", _solve_prior_problem, G, b, lam, prior, solver,
+                   boundary=opts["boundary"], taper=float(opts["taper"]),
+                   warm_start=opts["warm_start"])
+    info = _sol_info(sol)
+    info["time_per_iteration_s"] = timer.times["time_deconvolution_s"] / max(info["iterations"], 1)
+    rule = "gcv on the backprojection" if isinstance(snr, str) else "1/snr"
+    if lambda_factor(opts) != 1.0:
+        rule = f"{lambda_factor(opts):g} × {rule}"
+    options = {kk: v for kk, v in opts.items() if kk not in ("kernel_options", "pair_chunk")}
+    options["kernel"] = k.method
+    return x, {"options": options, "backprojection": path, "lambda": float(lam),
+               "lambda_rule": rule, "weights": weights_of(opts), **info}
+
+
+_PRIOR_DOC = """
+
+    Solves the Wiener problem with priors on the albedo (:mod:`nlosjax.wiener_priors`)::
+
+        min 1/(2λ)‖C′Dx − b′‖² + ½‖Dx‖² + ι(x ≥ 0) + l1·‖x‖₁ + tv·TV(x)
+
+    ``λ`` is ``gcv_scale`` (default 1, :data:`GCV_SCALE`) times GCV's λ on the
+    backprojection (``snr="gcv"``), or ``1/snr`` for a number; ``l1`` and ``tv`` are
+    relative to the unit Tikhonov term at the Wiener solution's peak, so one weight means one
+    thing in FISTA and ADMM and on any capture. Without priors (or where they are inactive)
+    the solution is the Wiener solution at that λ; from there (``warm_start="wiener"``) the solver only
+    removes what the data do not support. ``info`` reports ``lambda``, its rule, the weights,
+    ``iterations``, ``converged`` and the objective history.
+"""
 
 
 @register_method("gram-fista")
 def _gram_fista(meas, grid, *, falloff=False, interp="linear", kernel="sampled", nonneg=True,
                 l1=0.0, tv=0.0, tv_isotropic=True, tv_iterations=30, rtol=1e-4, max_steps=200,
-                stepsize="power", warm_start=None, snr="gcv", fast_bp="auto",
-                kernel_options=None, pair_chunk=None, timer=None):
-    """Regularised Gram deconvolution by FISTA (priors on the albedo exactly)."""
-    _, solver = prior_solver("gram-fista", dict(
-        stepsize=stepsize, rtol=rtol, max_steps=max_steps, tv_iterations=tv_iterations,
-        nonneg=nonneg, l1=l1, tv=tv, tv_isotropic=tv_isotropic))
-    return _gram_regularised("gram-fista", solver, meas, grid, falloff, interp, kernel,
-                             (nonneg, l1, tv, tv_isotropic, tv_iterations), warm_start, snr,
-                             kernel_options, pair_chunk, timer, {"stepsize": stepsize}, fast_bp)
+                stepsize="power", warm_start="wiener", snr="gcv", gcv_scale=GCV_SCALE,
+                boundary="edge", taper=0.5, fast_bp="auto", kernel_options=None,
+                pair_chunk=None, timer=None):
+    """Regularised Gram deconvolution by FISTA (the priors' prox exact, TV by FGP).
+
+    FISTA steps ``λ/(1 + λ)`` on this problem (its curvature spans the Tikhonov term and the
+    data term over ``λ``), so in ``max_steps`` it corrects the Wiener solution along the
+    data-dominated directions only; ``gram-admm`` solves the same problem exactly per step.
+    """
+    return _gram_regularised("gram-fista", meas, grid, dict(
+        falloff=falloff, interp=interp, kernel=kernel, nonneg=nonneg, l1=l1, tv=tv,
+        tv_isotropic=tv_isotropic, tv_iterations=tv_iterations, rtol=rtol, max_steps=max_steps,
+        stepsize=stepsize, warm_start=warm_start, snr=snr, gcv_scale=gcv_scale,
+        boundary=boundary, taper=taper,
+        fast_bp=fast_bp, kernel_options=kernel_options, pair_chunk=pair_chunk), timer)
 
 
 @register_method("gram-admm")
 def _gram_admm(meas, grid, *, falloff=False, interp="linear", kernel="sampled", nonneg=True,
-               l1=0.0, tv=0.0, tv_isotropic=True, tv_iterations=30, rtol=1e-4, max_steps=1000,
-               mu=0.05, adapt=True, warm_start=None, snr="gcv", fast_bp="auto",
-               kernel_options=None, pair_chunk=None, timer=None):
-    """Regularised Gram deconvolution by ADMM with the exact Fourier-domain x-update (priors
-    act on the depth-weighted albedo ``u = d(z)ρ``; see :class:`nlosjax.solvers.ADMM`)."""
-    _, solver = prior_solver("gram-admm", dict(
-        rtol=rtol, max_steps=max_steps, mu=mu, adapt=adapt, nonneg=nonneg, l1=l1, tv=tv,
-        tv_isotropic=tv_isotropic))
-    return _gram_regularised("gram-admm", solver, meas, grid, falloff, interp, kernel,
-                             (nonneg, l1, tv, tv_isotropic, 1), warm_start, snr,
-                             kernel_options, pair_chunk, timer, {"mu": mu, "adapt": adapt},
-                             fast_bp)
+               l1=0.0, tv=0.0, tv_isotropic=True, tv_iterations=30, rtol=1e-3, max_steps=300,
+               mu=100.0, adapt=False, warm_start="wiener", snr="gcv", gcv_scale=GCV_SCALE,
+               boundary="edge", taper=0.5, fast_bp="auto", kernel_options=None,
+               pair_chunk=None, timer=None):
+    """Regularised Gram deconvolution by ADMM: the u-update exact in the Fourier domain (one
+    FFT pair per step), separable priors exact per voxel, TV on ``∇(Dx)/D`` (exact across
+    x and y; along z up to the depth weight's change over one voxel).
+
+    ``mu``: the penalty relative to the unit Tikhonov term; ``adapt``: residual balancing
+    (Boyd et al. §3.4.1).
+    """
+    return _gram_regularised("gram-admm", meas, grid, dict(
+        falloff=falloff, interp=interp, kernel=kernel, nonneg=nonneg, l1=l1, tv=tv,
+        tv_isotropic=tv_isotropic, tv_iterations=tv_iterations, rtol=rtol, max_steps=max_steps,
+        mu=mu, adapt=adapt, warm_start=warm_start, snr=snr, gcv_scale=gcv_scale,
+        boundary=boundary, taper=taper,
+        fast_bp=fast_bp, kernel_options=kernel_options, pair_chunk=pair_chunk), timer)
+
+
+_gram_fista.__doc__ += _PRIOR_DOC
+_gram_admm.__doc__ += _PRIOR_DOC
 
 
 @register_method("full-fista")

@@ -30,6 +30,7 @@ from jaxtyping import Array
 from .gram import GramOperator
 from .linsolve import _norm
 from .priors import TV, Prior, Sum
+from .wiener_priors import WienerPriorProblem, admm_init, admm_step, admm_value
 
 __all__ = ["Solution", "LeastSquares", "FISTA", "ADMM", "MLEM", "solve", "power_iteration",
            "implicit_solve"]
@@ -140,17 +141,22 @@ class FISTA(eqx.Module):
     def _pg(self, problem, step):
         jaxopt = _jaxopt()
 
+        vg = hasattr(problem, "value_and_grad")  # value and gradient from one FFT pair
+
         def fun(x, problem):
-            return problem.data_term(x)
+            return problem.value_and_grad(x) if vg else problem.data_term(x)
 
         def prox(v, problem, scaling=1.0):
             return problem.prox(v, scaling)
 
         return jaxopt.ProximalGradient(fun=fun, prox=prox, stepsize=step, acceleration=True,
-                                       maxiter=self.max_steps, tol=0.0, jit=True)
+                                       maxiter=self.max_steps, tol=0.0, jit=True,
+                                       value_and_grad=vg)
 
     def init(self, problem: LeastSquares, x0):
-        if self.stepsize == "power":
+        if self.stepsize == "power" and hasattr(problem, "lipschitz"):
+            step = 1.0 / (1.02 * problem.lipschitz())  # known in closed form
+        elif self.stepsize == "power":
             L = power_iteration(problem.op, x0.shape, x0.dtype)
             step = 1.0 / (1.02 * jnp.maximum(L, jnp.finfo(x0.dtype).tiny))
         elif self.stepsize == "backtracking":
@@ -188,8 +194,11 @@ class ADMM(eqx.Module):
 
     Parameters
     ----------
-    mu : float
-        Initial penalty, for the problem scaled so that ``max |f̂| = 1``.
+    mu : float, optional
+        Initial penalty: for a :class:`LeastSquares` problem scaled so that ``max |f̂| = 1``
+        (default 0.05); for a :class:`~nlosjax.wiener_priors.WienerPriorProblem`, relative to
+        its unit Tikhonov term (default 100: about 200 steps to rtol 1e-4 on the simulations of
+        ``benchmarks/bench_priors.py``, against 500+ at 10 or 1000).
     adapt : bool
         Residual balancing (Boyd et al. §3.4.1): ``mu`` doubles when the primal residual is 10×
         the dual one and halves in the opposite case (scaled duals rescaled to match).
@@ -197,8 +206,13 @@ class ADMM(eqx.Module):
 
     rtol: float = 1e-4
     max_steps: int = eqx.field(static=True, default=500)
-    mu: float = 0.05
+    mu: float | None = None
     adapt: bool = eqx.field(static=True, default=True)
+
+    def _mu(self, problem):
+        if self.mu is not None:
+            return self.mu
+        return 100.0 if isinstance(problem, WienerPriorProblem) else 0.05
 
     @staticmethod
     def _parts(prior):
@@ -248,6 +262,8 @@ class ADMM(eqx.Module):
         return sum(jnp.roll(p[a], 1, axis=a) - p[a] for a in range(3))
 
     def init(self, problem: LeastSquares, x0):
+        if isinstance(problem, WienerPriorProblem):
+            return admm_init(problem, x0, self._mu(problem))
         G, K, dtd, _, window, b, kmax = self._setup(problem)
         f = G.fft_shape
         u = G._pad_origin(x0 * G.weight[None, None, :])
@@ -255,10 +271,13 @@ class ADMM(eqx.Module):
         z2 = self._grad(u)
         return {"u": u, "z0": z0, "z1": u, "z2": z2, "y0": jnp.zeros_like(z0),
                 "y1": jnp.zeros_like(u), "y2": jnp.zeros_like(z2),
-                "res": jnp.asarray(jnp.inf, u.dtype), "mu": jnp.asarray(self.mu, u.dtype),
+                "res": jnp.asarray(jnp.inf, u.dtype),
+                "mu": jnp.asarray(self._mu(problem), u.dtype),
                 "k": jnp.asarray(0)}
 
     def step(self, problem: LeastSquares, c):
+        if isinstance(problem, WienerPriorProblem):
+            return admm_step(problem, c, self.adapt)
         G, K, dtd, (support, inner), window, b, kmax = self._setup(problem)
         tv, seps = self._parts(problem.prior)
         f = G.fft_shape
@@ -337,6 +356,8 @@ class ADMM(eqx.Module):
         return c["res"] <= self.rtol
 
     def value(self, c, problem=None):
+        if isinstance(problem, WienerPriorProblem):
+            return admm_value(problem, c)
         G = problem.op
         n = G.vol_shape
         u = c["z1"][:n[0], :n[1], :n[2]]  # the feasible split (support and priors hold)
@@ -396,7 +417,7 @@ def _value(solver, carry, problem):
 
 
 def _objective(solver, problem, x):
-    if isinstance(solver, ADMM):
+    if isinstance(solver, ADMM) and not isinstance(problem, WienerPriorProblem):
         # ADMM's TV acts on u = d·x, its separable terms on x
         G = problem.op
         tv, seps = ADMM._parts(problem.prior)
@@ -416,7 +437,8 @@ def solve(solver, problem: LeastSquares, x0=None, *, unroll: bool = False) -> So
     differentiation only). ``unroll=True``: ``lax.scan`` over ``max_steps`` with the updates
     frozen once the rule is met, so reverse-mode autodiff runs through every iteration.
     """
-    x0 = jnp.zeros(problem.x_shape, problem.b.dtype) if x0 is None else x0
+    dtype = problem.dtype if isinstance(problem, WienerPriorProblem) else problem.b.dtype
+    x0 = jnp.zeros(problem.x_shape, dtype) if x0 is None else x0
     carry0 = solver.init(problem, x0)
     n = solver.max_steps
     hist0 = jnp.full((n,), jnp.nan, x0.dtype)
@@ -424,7 +446,9 @@ def solve(solver, problem: LeastSquares, x0=None, *, unroll: bool = False) -> So
     def body(state):
         k, carry, hist = state
         new = solver.step(problem, carry)
-        obj = _objective(solver, problem, _value(solver, new, problem))
+        # a solver that has the objective at hand carries it (ADMM on J: no extra FFT)
+        obj = new["obj"] if "obj" in new else _objective(solver, problem,
+                                                         _value(solver, new, problem))
         return k + 1, new, hist.at[k].set(obj.astype(hist.dtype))
 
     if unroll:

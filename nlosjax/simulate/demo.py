@@ -97,8 +97,6 @@ DEPTH_THRESHOLD = 0.2
 # iteration caps that keep the whole demo under two minutes on 2 CPU cores; every other option
 # is the method's default (the table is a quick look, not a converged benchmark)
 DEMO_OPTIONS = {
-    "gram-admm": {"max_steps": 150},
-    "gram-fista": {"max_steps": 100},
     "full-cg": {"max_steps": 20},
     "full-fista": {"max_steps": 15},
     "full-poisson": {"max_steps": 20},

@@ -1,0 +1,263 @@
+"""The priors' problem of ``gram-fista`` / ``gram-admm``: the Wiener problem plus priors.
+
+``gram-wiener`` solves ``min_u ‖C u − b̃‖² + λ max|f̂|² ‖u‖²`` exactly, with ``C`` the
+circulant extension of the Gram convolution on the padded FFT grid, ``b̃`` the
+backprojection continued past the volume's faces (:meth:`nlosjax.gram.GramOperator.extend`)
+and ``u = d(z)·ρ`` on the volume (free in the pad): the albedo times the Gram's depth weight,
+the quantity the convolution and the Tikhonov term act on. :class:`WienerPriorProblem` adds
+priors on ``u`` to that same objective, normalised so that its weights mean one thing on every
+capture::
+
+    J(u) = 1/(2λ) ‖C′u − b′‖² + ½ ‖u‖² + Γ(u_vol)
+
+* ``C′ = C / max|f̂|``; ``b′`` is scaled so that the Wiener solution's peak on the volume is 1;
+  ``λ`` is the Wiener filter's (relative to ``max|f̂|²``: GCV by default);
+* ``Γ`` acts on ``u_vol`` (non-negativity, ``l1·‖u‖₁``, ``tv·TV(u)``); dividing the data term
+  by ``λ`` makes the Tikhonov term's weight 1, so ``l1`` and ``tv`` are relative to it at the
+  scale of the peak: ``l1 = 0.1`` costs a voxel at 10 % of the peak as much as its Tikhonov
+  term's slope there. Non-negativity of ``u`` is non-negativity of the albedo.
+* The albedo is ``ρ = s · u_vol / d(z)`` (:meth:`WienerPriorProblem.albedo`).
+
+Both solvers see exactly this problem (FISTA with the priors' prox, TV by FGP; ADMM with the
+u-update exact in the Fourier domain and TV by its own split), so their solutions agree.
+Without priors (or where they are inactive) the minimiser is the Wiener solution itself, which
+is where both start: the priors only have to remove what the data do not support (negative
+lobes, background), not re-derive the image from zero — the earlier formulation
+(``min ½‖ρ_bp − Gρ‖² + Γ`` from zero, no quadratic term) came out blurrier than plain
+backprojection on real captures after its 200 iterations.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array
+
+from .gram import GramOperator, wiener_filter, wiener_floor
+from .priors import TV, Prior, Sum
+
+__all__ = ["WienerPriorProblem", "split_prior"]
+
+
+def split_prior(prior) -> tuple:
+    """``(tv, separable)``: the prior's TV term (or None) and its separable terms as one
+    :class:`~nlosjax.priors.Sum` (or None)."""
+    terms = () if prior is None else (prior.terms if isinstance(prior, Sum) else (prior,))
+    tv = [t for t in terms if isinstance(t, TV)]
+    seps = [t for t in terms if t.separable]
+    return (tv[0] if tv else None), (Sum(*seps) if seps else None)
+
+
+def _rfft_weights(fft_shape, dtype):
+    """Parseval weights of ``rfftn`` coefficients: ``‖v‖² = Σ w |v̂|² / N``."""
+    fz = fft_shape[2]
+    w = jnp.full((fz // 2 + 1,), 2.0, dtype).at[0].set(1.0)
+    if fz % 2 == 0:
+        w = w.at[-1].set(1.0)
+    return w[None, None, :] / float(fft_shape[0] * fft_shape[1] * fz)
+
+
+class WienerPriorProblem(eqx.Module):
+    """``J(u) = 1/(2λ)‖C′u − b′‖² + ½‖u‖² + Γ(u_vol)`` on the padded grid (module docstring).
+
+    Build it with :meth:`from_gram`. ``u`` has the FFT grid's shape ``fft_shape`` with the
+    volume at the origin (``u[:nx, :ny, :nz]``); :meth:`albedo` maps it to ``ρ`` (the volume's
+    shape, the capture's units).
+
+    Attributes
+    ----------
+    kernel_hat : complex array
+        ``rfftn`` of the kernel divided by ``max|f̂|``.
+    b_hat : complex array
+        ``rfftn`` of the normalised, extended right-hand side ``b′``.
+    lam : scalar array
+        ``λ`` relative to ``max|f̂|²`` (floored at ``eps``, as the Wiener solve).
+    weight : (n_z,) array
+        The Gram's depth weight ``d(z)``.
+    scale : scalar array
+        ``s``: ``ρ = s · u_vol / d``.
+    prior : Prior or None
+        Acts on ``u_vol``.
+    """
+
+    kernel_hat: Array
+    b_hat: Array
+    lam: Array
+    weight: Array
+    scale: Array
+    prior: Prior | None
+    vol_shape: tuple[int, int, int] = eqx.field(static=True)
+    fft_shape: tuple[int, int, int] = eqx.field(static=True)
+
+    @classmethod
+    def from_gram(cls, G: GramOperator, b, lam, prior=None, *, boundary: str = "edge",
+                  taper: float = 0.5) -> WienerPriorProblem:
+        """The problem of backprojection ``b`` (volume shape) with Gram operator ``G`` and the
+        Wiener ``λ`` (``boundary``/``taper`` as :func:`nlosjax.deconv.wiener`)."""
+        f, n = G.fft_shape, G.vol_shape
+        dtype = G.kernel_hat.real.dtype
+        lam = jnp.maximum(jnp.asarray(lam, dtype), wiener_floor(dtype))
+        kmax = jnp.max(jnp.abs(G.kernel_hat))
+        kmax = jnp.where(kmax > 0, kmax, 1.0)
+        bh = jnp.fft.rfftn(G.extend(b.astype(dtype), boundary, taper))
+        # the Wiener solution fixes the units: its peak on the volume is 1
+        u = jnp.fft.irfftn(wiener_filter(G.kernel_hat, lam) * bh, s=f)
+        peak = jnp.max(u[:n[0], :n[1], :n[2]])
+        peak = jnp.where(peak > 0, peak, jnp.max(jnp.abs(u)))
+        peak = jnp.where(peak > 0, peak, 1.0)
+        return cls(kernel_hat=G.kernel_hat / kmax, b_hat=bh / (kmax * peak), lam=lam,
+                   weight=G.weight, scale=peak, prior=prior, vol_shape=tuple(n),
+                   fft_shape=tuple(f))
+
+    # -- the objective --------------------------------------------------------------------------
+    def value_and_grad(self, u):
+        """The data term ``1/(2λ)‖C′u − b′‖² + ½‖u‖²`` (Parseval on the ``rfftn``
+        coefficients) and its gradient ``F⁻¹[((|K′|² + λ) û − K̄′b̂′)/λ]``: one FFT pair."""
+        w = _rfft_weights(self.fft_shape, u.dtype)
+        uh = jnp.fft.rfftn(u)
+        r = self.kernel_hat * uh - self.b_hat
+        val = 0.5 * jnp.sum(w * jnp.abs(r) ** 2) / self.lam + 0.5 * jnp.vdot(u, u).real
+        g = jnp.fft.irfftn((jnp.conj(self.kernel_hat) * r) / self.lam + uh, s=self.fft_shape)
+        return val, g
+
+    def data_term(self, u):
+        return self.value_and_grad(u)[0]
+
+    def gradient(self, u):
+        return self.value_and_grad(u)[1]
+
+    def lipschitz(self):
+        """``‖∇²J_data‖ = (1 + λ)/λ`` (``max|K′| = 1``)."""
+        return (1.0 + self.lam) / self.lam
+
+    def volume(self, u):
+        """``u`` on the volume (``u[:nx, :ny, :nz]``)."""
+        n = self.vol_shape
+        return u[:n[0], :n[1], :n[2]]
+
+    def objective(self, u):
+        v = self.data_term(u)
+        return v if self.prior is None else v + self.prior.value(self.volume(u))
+
+    def prox(self, v, t):
+        """The prior's prox on the volume; the pad is free."""
+        if self.prior is None:
+            return v
+        n = self.vol_shape
+        return v.at[:n[0], :n[1], :n[2]].set(self.prior.prox(self.volume(v), t))
+
+    @property
+    def x_shape(self):
+        return self.fft_shape
+
+    @property
+    def dtype(self):
+        return self.weight.dtype
+
+    # -- the start and the result ---------------------------------------------------------------
+    def wiener(self):
+        """The unconstrained minimiser (the Wiener solution), on the padded grid."""
+        K = self.kernel_hat
+        return jnp.fft.irfftn(jnp.conj(K) * self.b_hat / (jnp.abs(K) ** 2 + self.lam),
+                              s=self.fft_shape)
+
+    def albedo(self, u):
+        """``ρ = s · u_vol / d(z)`` (the volume's shape, the capture's units; 0 where ``d``
+        underflows, as the Wiener solve)."""
+        w = self.weight[None, None, :]
+        safe = w > jnp.finfo(w.dtype).tiny
+        return jnp.where(safe, self.volume(u) * self.scale / jnp.where(safe, w, 1.0), 0.0)
+
+
+# -- ADMM on J (nlosjax.solvers.ADMM takes this path for a WienerPriorProblem) ------------------
+def _grad(u):
+    return jnp.stack([jnp.roll(u, -1, axis=a) - u for a in range(3)])
+
+
+def _grad_t(p):
+    return sum(jnp.roll(p[a], 1, axis=a) - p[a] for a in range(3))
+
+
+def _masks(problem):
+    f, n = problem.fft_shape, problem.vol_shape
+    vol = jnp.zeros(f, bool).at[:n[0], :n[1], :n[2]].set(True)
+    # TV counts the differences between neighbours inside the volume (Neumann, as priors.TV);
+    # the differences that reach into the pad stay free
+    inner = jnp.stack([vol & jnp.roll(vol, -1, axis=a) for a in range(3)])
+    return vol, inner
+
+
+def _dtd(fft_shape, dtype):
+    f = fft_shape
+    w = [2.0 - 2.0 * jnp.cos(2 * jnp.pi * jnp.fft.fftfreq(f[0]))[:, None, None],
+         2.0 - 2.0 * jnp.cos(2 * jnp.pi * jnp.fft.fftfreq(f[1]))[None, :, None],
+         2.0 - 2.0 * jnp.cos(2 * jnp.pi * jnp.fft.rfftfreq(f[2]))[None, None, :]]
+    return (w[0] + w[1] + w[2]).astype(dtype)  # fftfreq is float64 under x64
+
+
+def admm_init(problem: WienerPriorProblem, u0, mu):
+    """ADMM's state for ``J`` (splits ``z₁ = u`` for the separable priors, ``z₂ = ∇u`` for
+    TV)."""
+    z2 = _grad(u0)
+    return {"u": u0, "z1": u0, "y1": jnp.zeros_like(u0), "z2": z2, "y2": jnp.zeros_like(z2),
+            "res": jnp.asarray(jnp.inf, u0.dtype), "mu": jnp.asarray(mu, u0.dtype),
+            "obj": jnp.asarray(jnp.nan, u0.dtype), "k": jnp.asarray(0)}
+
+
+def admm_step(problem: WienerPriorProblem, c, adapt: bool):
+    """One ADMM step on ``J``: the u-update ``((|K′|²/λ + 1) + μ(1 + ∇ᵀ∇)) u = …`` is exact and
+    diagonal after one ``rfftn`` (one FFT pair per step); the z-updates are the priors' proxes
+    (separable: per voxel; TV: shrinkage of the differences inside the volume)."""
+    tv, seps = split_prior(problem.prior)
+    vol, inner = _masks(problem)
+    lam, mu = problem.lam, c["mu"]
+    f = problem.fft_shape
+    K = problem.kernel_hat
+    r = c["z1"] - c["y1"]
+    den = jnp.abs(K) ** 2 / lam + 1.0 + mu
+    if tv is not None:
+        r = r + _grad_t(c["z2"] - c["y2"])
+        den = den + mu * _dtd(f, r.dtype)
+    uh = (jnp.conj(K) * problem.b_hat / lam + mu * jnp.fft.rfftn(r)) / den
+    u = jnp.fft.irfftn(uh, s=f)
+    v1 = u + c["y1"]
+    z1 = v1 if seps is None else jnp.where(vol, seps.prox(v1, 1.0 / mu), v1)
+    if tv is not None:
+        gu = _grad(u)
+        v2 = gu + c["y2"]
+        k = jnp.asarray(tv.weight, u.dtype) / mu
+        if tv.isotropic:
+            nrm = jnp.sqrt(jnp.sum(jnp.where(inner, v2, 0.0) ** 2, axis=0, keepdims=True))
+            z2 = v2 * jnp.maximum(1.0 - k / jnp.maximum(nrm, jnp.finfo(u.dtype).tiny), 0.0)
+        else:
+            z2 = jnp.sign(v2) * jnp.maximum(jnp.abs(v2) - k, 0.0)
+        z2 = jnp.where(inner, z2, v2)
+        y2 = c["y2"] + gu - z2
+        split2 = jnp.linalg.norm(jnp.where(inner, gu - z2, 0.0))
+    else:
+        z2, y2, split2 = c["z2"], c["y2"], 0.0
+    y1 = c["y1"] + u - z1
+    # stop when the image stops changing and the splits agree with it (relative, on the volume)
+    nz = jnp.maximum(jnp.linalg.norm(jnp.where(vol, z1, 0.0)), jnp.finfo(u.dtype).tiny)
+    change = jnp.linalg.norm(jnp.where(vol, z1 - c["z1"], 0.0)) / nz
+    split = jnp.sqrt(jnp.sum(jnp.where(vol, u - z1, 0.0) ** 2) + split2 ** 2) / nz
+    res = jnp.maximum(change, split)
+    # the objective: the data term at u by Parseval on the coefficients at hand, the prior at
+    # the feasible split (no extra FFT)
+    w = _rfft_weights(f, u.dtype)
+    data = 0.5 * jnp.sum(w * jnp.abs(K * uh - problem.b_hat) ** 2) / lam + 0.5 * jnp.vdot(u, u)
+    obj = data if problem.prior is None else data + problem.prior.value(problem.volume(z1))
+    new_mu = mu
+    if adapt:  # Boyd et al. §3.4.1 on the split residual against the change, every 10th step
+        go = (c["k"] % 10 == 9) & (c["k"] < 500)
+        new_mu = jnp.where(go & (split > 10 * change), 2 * mu,
+                           jnp.where(go & (change > 10 * split), mu / 2, mu))
+    ratio = mu / new_mu  # scaled duals y = λ/μ follow the penalty
+    return {"u": u, "z1": z1, "y1": y1 * ratio, "z2": z2, "y2": y2 * ratio, "res": res,
+            "mu": new_mu, "obj": obj.real.astype(u.dtype), "k": c["k"] + 1}
+
+
+def admm_value(problem: WienerPriorProblem, c):
+    """``u`` from the feasible split ``z₁`` (the priors' constraints hold on it)."""
+    return c["z1"]

@@ -1,0 +1,150 @@
+"""The priors' problem (nlosjax.wiener_priors): the Wiener problem plus priors.
+
+Closed forms (no prior: the Wiener solution), the gradient against autodiff, the two solvers
+against each other and the KKT conditions, the honest converged flag, and on a simulation the
+product's defaults (gram-admm against gram-wiener).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import nlosjax as nj
+from nlosjax import metrics
+from nlosjax.gram import GramOperator
+from nlosjax.priors import make_prior
+from nlosjax.solvers import ADMM, FISTA, solve
+from nlosjax.wiener_priors import WienerPriorProblem
+
+
+def _problem(prior=None, lam=1e-3, dtype=jnp.float64):
+    rng = np.random.default_rng(0)
+    n = (8, 9, 7)
+    i, j, k = np.meshgrid(np.arange(9), np.arange(9), np.arange(7), indexing="ij")
+    kern = np.exp(-((i - 4) ** 2 + (j - 4) ** 2) / 4.0 - (k - 3) ** 2 / 2.0)
+    G = GramOperator(jnp.asarray(kern, dtype), n, weight=jnp.linspace(1.0, 0.3, 7, dtype=dtype))
+    x = np.zeros(n)
+    x[3:5, 3:6, 2] = 1.0
+    x[1, 6, 5] = 0.5
+    b = G(jnp.asarray(x, dtype)) + 0.01 * rng.standard_normal(n)
+    return G, b, WienerPriorProblem.from_gram(G, b, lam, prior)
+
+
+@pytest.mark.float64
+def test_no_prior_minimiser_is_the_wiener_solution():
+    G, b, p = _problem()
+    u = p.wiener()
+    ref = G.wiener(b, 1e-3, boundary="edge")
+    np.testing.assert_allclose(p.albedo(u), ref, atol=1e-13 * float(jnp.max(jnp.abs(ref))))
+    assert float(jnp.max(jnp.abs(p.gradient(u)))) < 1e-10
+    # the units: the Wiener solution's peak on the volume is 1
+    assert float(jnp.max(p.volume(u))) == pytest.approx(1.0, rel=1e-12)
+
+
+@pytest.mark.float64
+def test_value_and_gradient_against_a_direct_evaluation():
+    _, _, p = _problem()
+    u = p.wiener() + 0.1 * jnp.asarray(np.random.default_rng(1).standard_normal(p.fft_shape))
+
+    def direct(u):
+        r = (jnp.fft.irfftn(p.kernel_hat * jnp.fft.rfftn(u), s=p.fft_shape)
+             - jnp.fft.irfftn(p.b_hat, s=p.fft_shape))
+        return 0.5 * jnp.sum(r**2) / p.lam + 0.5 * jnp.sum(u**2)
+
+    v, g = p.value_and_grad(u)
+    assert float(v) == pytest.approx(float(direct(u)), rel=1e-12)
+    np.testing.assert_allclose(g, jax.grad(direct)(u), atol=1e-10 * float(jnp.max(jnp.abs(g))))
+    # the closed-form Lipschitz constant bounds the curvature along a random direction
+    d = jnp.asarray(np.random.default_rng(2).standard_normal(p.fft_shape))
+    curv = jnp.vdot(d, p.gradient(u + d) - p.gradient(u)) / jnp.vdot(d, d)
+    assert 0 < float(curv) <= float(p.lipschitz()) * (1 + 1e-12)
+
+
+@pytest.mark.float64
+@pytest.mark.parametrize("weights", [{}, {"l1": 0.05},
+                                     pytest.param({"tv": 0.02}, marks=pytest.mark.slow)])
+def test_admm_and_fista_solve_the_same_problem(weights):
+    """One weight means one thing in both solvers: their solutions agree (TV included)."""
+    prior = make_prior(nonneg=True, tv_iterations=300, **weights)
+    _, _, p = _problem(prior)
+    sa = solve(ADMM(rtol=1e-9, max_steps=20000, adapt=False), p, p.wiener())
+    sf = solve(FISTA(rtol=1e-13, max_steps=20000), p, p.wiener())
+    assert bool(sa.converged)
+    ja, jf = float(p.objective(sa.value)), float(p.objective(sf.value))
+    assert ja == pytest.approx(jf, rel=1e-8)
+    peak = float(jnp.max(p.albedo(sf.value)))
+    np.testing.assert_allclose(p.albedo(sa.value), p.albedo(sf.value), atol=1e-5 * peak)
+    # and the prior changed the solution (the test would pass trivially otherwise)
+    assert float(jnp.max(jnp.abs(p.albedo(sa.value) - p.albedo(p.wiener())))) > 1e-3 * peak
+
+
+@pytest.mark.float64
+def test_admm_tv_minimises_the_tv_objective():
+    """ADMM's TV split minimises the same J as FISTA's FGP prox (the slow test above checks the
+    solutions agree): its converged objective is below any FISTA iterate's."""
+    prior = make_prior(nonneg=True, tv=0.02, tv_iterations=50)
+    _, _, p = _problem(prior)
+    sa = solve(ADMM(rtol=1e-8, max_steps=20000, adapt=False), p, p.wiener())
+    sf = solve(FISTA(rtol=1e-12, max_steps=300), p, p.wiener())
+    assert bool(sa.converged)
+    ja, jf, jw = (float(p.objective(v)) for v in (sa.value, sf.value, p.prox(p.wiener(), 1.0)))
+    assert ja <= jf * (1 + 1e-7) and jf < jw
+    assert jf - ja < 1e-2 * (jw - ja)  # FISTA is most of the way there: the same problem
+
+
+@pytest.mark.float64
+def test_nonneg_solution_satisfies_kkt():
+    _, _, p = _problem(make_prior(nonneg=True))
+    sol = solve(ADMM(rtol=1e-10, max_steps=20000, adapt=False), p, p.wiener())
+    u, g = sol.value, p.gradient(sol.value)
+    gv, uv = p.volume(g), p.volume(u)
+    scale = float(jnp.max(jnp.abs(p.gradient(jnp.zeros_like(u)))))
+    assert float(jnp.min(uv)) >= 0.0
+    free = uv > 1e-6
+    assert float(jnp.max(jnp.abs(jnp.where(free, gv, 0.0)))) < 1e-5 * scale
+    assert float(jnp.min(jnp.where(free, 0.0, gv))) > -1e-5 * scale  # active: pushes below 0
+    pad = jnp.ones(p.fft_shape, bool).at[:8, :9, :7].set(False)
+    assert float(jnp.max(jnp.abs(jnp.where(pad, g, 0.0)))) < 1e-5 * scale
+    assert int(jnp.sum(~free)) > 0  # the constraint is active somewhere
+
+
+def test_converged_flag_is_honest():
+    _, _, p = _problem(make_prior(nonneg=True), dtype=jnp.float32)
+    sol = solve(ADMM(rtol=1e-7, max_steps=3), p, p.wiener())
+    assert not bool(sol.converged) and int(sol.iterations) == 3
+    assert "not converged" in sol.message
+    hist = np.asarray(sol.objective)
+    assert np.all(np.isfinite(hist[:3]))
+
+
+def _s_capture(photons):
+    from nlosjax.simulate import SpadNoise, simulate_measurement
+    from nlosjax.simulate.scenes import Scene, letter_s
+
+    n = 16
+    scan = nj.Scan.confocal(nj.Scan.grid((0, 0), 0.5, (n, n)), grid_shape=(n, n))
+    t = nj.TimeAxis(0.0, 0.0096, 150)
+    grid = nj.VolumeGrid([-0.15, -0.15, 0.25], [0.15, 0.15, 0.45], (16, 16, 12))
+    sc = Scene.from_parts((letter_s((0.0, 0.0, 0.35), 0.22), 1.0), name="S")
+    m = simulate_measurement(scan, t, sc, 20_000, seed=1, noise=SpadNoise(
+        photons=photons, dark=0.05, ambient=0.05, jitter_sigma=0.004))
+    return m, grid, sc.depth_map(grid)
+
+
+def _score(r, grid, gt):
+    return metrics.score(np.asarray(r.albedo, np.float64), grid, *gt)
+
+
+def test_default_priors_help_and_say_what_they_chose():
+    m, grid, gt = _s_capture(1e5)
+    w = _score(nj.reconstruct(m, grid, method="gram-wiener"), grid, gt)
+    r = nj.reconstruct(m, grid, method="gram-admm")
+    s = _score(r, grid, gt)
+    assert r.info["converged"], r.info["message"]
+    assert s["iou"] >= w["iou"] + 0.02, (s, w)
+    assert s["depth_rmse"] <= w["depth_rmse"] * 1.05 + 1e-9
+    assert r.info["lambda_rule"].startswith("gcv")
+    assert r.info["weights"]["nonneg"] is True and "why" in r.info["weights"]

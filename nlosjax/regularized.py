@@ -249,9 +249,9 @@ _PRIOR_DOC = """
     backprojection (``snr="gcv"``), or ``1/snr`` for a number; ``l1`` and ``tv`` are
     relative to the unit Tikhonov term at the Wiener solution's peak, so one weight means one
     thing in FISTA and ADMM and on any capture. Without priors (or where they are inactive)
-    the solution is the Wiener solution at that λ; from there (``warm_start="wiener"``) the solver only
-    removes what the data do not support. ``info`` reports ``lambda``, its rule, the weights,
-    ``iterations``, ``converged`` and the objective history.
+    the solution is the Wiener solution at that λ; from there (``warm_start="wiener"``) the
+    solver only removes what the data do not support. ``info`` reports ``lambda``, its rule,
+    the weights, ``iterations``, ``converged`` and the objective history.
 """
 
 

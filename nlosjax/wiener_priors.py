@@ -30,7 +30,6 @@ backprojection on real captures after its 200 iterations.
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 

@@ -198,16 +198,24 @@ class ADMM(eqx.Module):
         Initial penalty: for a :class:`LeastSquares` problem scaled so that ``max |f̂| = 1``
         (default 0.05); for a :class:`~nlosjax.wiener_priors.WienerPriorProblem`, relative to
         its unit Tikhonov term (default 100: about 200 steps to rtol 1e-4 on the simulations of
-        ``benchmarks/bench_priors.py``, against 500+ at 10 or 1000).
+        ``benchmarks/bench_priors.py``, against 500+ at 10 or 1000; the methods pass 30 with
+        ``relax=1.8``).
     adapt : bool
         Residual balancing (Boyd et al. §3.4.1): ``mu`` doubles when the primal residual is 10×
         the dual one and halves in the opposite case (scaled duals rescaled to match).
+    relax : float
+        Over-relaxation α ∈ (0, 2) (Boyd et al. §3.4.3), for a
+        :class:`~nlosjax.wiener_priors.WienerPriorProblem`: with α = 1.8 and ``mu=30`` ADMM met
+        rtol 1e-3 in 32–38 steps on four simulations, 1 % from the converged volume, against
+        54–77 steps and 4–6 % at α = 1, ``mu=100`` (the demo scene and three scenes of
+        ``benchmarks/bench_priors.py``).
     """
 
     rtol: float = 1e-4
     max_steps: int = eqx.field(static=True, default=500)
     mu: float | None = None
     adapt: bool = eqx.field(static=True, default=True)
+    relax: float = eqx.field(static=True, default=1.0)
 
     def _mu(self, problem):
         if self.mu is not None:
@@ -264,6 +272,9 @@ class ADMM(eqx.Module):
     def init(self, problem: LeastSquares, x0):
         if isinstance(problem, WienerPriorProblem):
             return admm_init(problem, x0, self._mu(problem))
+        if self.relax != 1.0:
+            raise ValueError("relax: over-relaxation is implemented for a WienerPriorProblem "
+                             "only; use relax=1 on a LeastSquares problem")
         G, K, dtd, _, window, b, kmax = self._setup(problem)
         f = G.fft_shape
         u = G._pad_origin(x0 * G.weight[None, None, :])
@@ -277,7 +288,7 @@ class ADMM(eqx.Module):
 
     def step(self, problem: LeastSquares, c):
         if isinstance(problem, WienerPriorProblem):
-            return admm_step(problem, c, self.adapt)
+            return admm_step(problem, c, self.adapt, self.relax)
         G, K, dtd, (support, inner), window, b, kmax = self._setup(problem)
         tv, seps = self._parts(problem.prior)
         f = G.fft_shape

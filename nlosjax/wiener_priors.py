@@ -204,7 +204,7 @@ def admm_init(problem: WienerPriorProblem, u0, mu):
             "obj": jnp.asarray(jnp.nan, u0.dtype), "k": jnp.asarray(0)}
 
 
-def admm_step(problem: WienerPriorProblem, c, adapt: bool):
+def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0):
     """One ADMM step on ``J``: the u-update ``((|K′|²/λ + 1) + μ(1 + ∇ᵀ∇)) u = …`` is exact and
     diagonal after one ``rfftn`` (one FFT pair per step); the z-updates are the priors' proxes
     (separable: per voxel; TV: shrinkage of the differences inside the volume)."""
@@ -220,11 +220,14 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool):
         den = den + mu * _dtd(f, r.dtype)
     uh = (jnp.conj(K) * problem.b_hat / lam + mu * jnp.fft.rfftn(r)) / den
     u = jnp.fft.irfftn(uh, s=f)
-    v1 = u + c["y1"]
+    # over-relaxation (Boyd et al. §3.4.3): the z- and dual updates see α·u + (1 − α)·z_prev
+    ur = relax * u + (1.0 - relax) * c["z1"]
+    v1 = ur + c["y1"]
     z1 = v1 if seps is None else jnp.where(vol, seps.prox(v1, 1.0 / mu), v1)
     if tv is not None:
         gu = _grad(u)
-        v2 = gu + c["y2"]
+        gr = relax * gu + (1.0 - relax) * c["z2"]
+        v2 = gr + c["y2"]
         k = jnp.asarray(tv.weight, u.dtype) / mu
         if tv.isotropic:
             nrm = jnp.sqrt(jnp.sum(jnp.where(inner, v2, 0.0) ** 2, axis=0, keepdims=True))
@@ -232,11 +235,11 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool):
         else:
             z2 = jnp.sign(v2) * jnp.maximum(jnp.abs(v2) - k, 0.0)
         z2 = jnp.where(inner, z2, v2)
-        y2 = c["y2"] + gu - z2
+        y2 = c["y2"] + gr - z2
         split2 = jnp.linalg.norm(jnp.where(inner, gu - z2, 0.0))
     else:
         z2, y2, split2 = c["z2"], c["y2"], 0.0
-    y1 = c["y1"] + u - z1
+    y1 = c["y1"] + ur - z1
     # stop when the image stops changing and the splits agree with it (relative, on the volume)
     nz = jnp.maximum(jnp.linalg.norm(jnp.where(vol, z1, 0.0)), jnp.finfo(u.dtype).tiny)
     change = jnp.linalg.norm(jnp.where(vol, z1 - c["z1"], 0.0)) / nz

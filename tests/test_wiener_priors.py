@@ -96,9 +96,10 @@ def test_admm_tv_minimises_the_tv_objective():
 
 
 @pytest.mark.float64
-def test_nonneg_solution_satisfies_kkt():
+@pytest.mark.parametrize("relax", [1.0, 1.8])
+def test_nonneg_solution_satisfies_kkt(relax):
     _, _, p = _problem(make_prior(nonneg=True))
-    sol = solve(ADMM(rtol=1e-10, max_steps=20000, adapt=False), p, p.wiener())
+    sol = solve(ADMM(rtol=1e-10, max_steps=20000, adapt=False, relax=relax), p, p.wiener())
     u, g = sol.value, p.gradient(sol.value)
     gv, uv = p.volume(g), p.volume(u)
     scale = float(jnp.max(jnp.abs(p.gradient(jnp.zeros_like(u)))))
@@ -118,6 +119,18 @@ def test_converged_flag_is_honest():
     assert "not converged" in sol.message
     hist = np.asarray(sol.objective)
     assert np.all(np.isfinite(hist[:3]))
+
+
+def test_relax_is_checked():
+    from nlosjax.gram import GramOperator as _G
+    from nlosjax.solvers import LeastSquares
+
+    G = _G(jnp.ones((3, 3, 3)), (4, 4, 4))
+    with pytest.raises(ValueError, match="relax"):
+        solve(ADMM(relax=1.5), LeastSquares(G, jnp.ones((4, 4, 4))))
+    m, grid, _ = _s_capture(1e5)
+    with pytest.raises(ValueError, match="relax"):
+        nj.reconstruct(m, grid, method="gram-admm", relax=2.0)
 
 
 def _s_capture(photons):

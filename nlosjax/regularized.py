@@ -281,7 +281,7 @@ def _gram_fista(meas, grid, *, falloff=False, interp="linear", kernel="sampled",
 @register_method("gram-admm")
 def _gram_admm(meas, grid, *, falloff=False, interp="linear", kernel="sampled", nonneg=True,
                l1=0.0, tv=0.0, tv_isotropic=True, tv_iterations=30, rtol=1e-3, max_steps=300,
-               mu=30.0, adapt=False, relax=1.8, warm_start="wiener", snr="gcv",
+               mu=100.0, adapt=False, relax=1.8, warm_start="wiener", snr="gcv",
                gcv_scale=GCV_SCALE, boundary="edge", taper=0.5, fast_bp="auto",
                kernel_options=None, pair_chunk=None, timer=None):
     """Regularised Gram deconvolution by ADMM: the u-update exact in the Fourier domain (one
@@ -289,8 +289,9 @@ def _gram_admm(meas, grid, *, falloff=False, interp="linear", kernel="sampled", 
     x and y; along z up to the depth weight's change over one voxel).
 
     ``mu``: the penalty relative to the unit Tikhonov term; ``relax``: over-relaxation
-    (Boyd et al. §3.4.3; ``mu=30``, ``relax=1.8``: 32–38 steps to rtol 1e-3 on the
-    simulations, 1 % from the converged volume); ``adapt``: residual balancing (§3.4.1).
+    (Boyd et al. §3.4.3); ``adapt``: residual balancing (§3.4.1). Measured (2 cores), steps to
+    rtol 1e-3: ``mu=100, relax=1.8`` (default) 54–60 on four simulations and 86 on the SU
+    capture; ``mu=30, relax=1.8`` 32–38 and 185; ``mu=100, relax=1`` 62–77 and 144.
     """
     return _gram_regularised("gram-admm", meas, grid, dict(
         falloff=falloff, interp=interp, kernel=kernel, nonneg=nonneg, l1=l1, tv=tv,

@@ -29,8 +29,18 @@ from jaxtyping import Array
 
 from .gram import GramOperator
 from .linsolve import _norm
-from .priors import TV, Prior, Sum
-from .wiener_priors import WienerPriorProblem, admm_init, admm_step, admm_value
+from .priors import Prior, Sum
+from .wiener_priors import (
+    WienerPriorProblem,
+    admm_init,
+    admm_step,
+    admm_value,
+    circular_gradient,
+    circular_gradient_t,
+    laplacian_symbol,
+    split_prior,
+    volume_masks,
+)
 
 __all__ = ["Solution", "LeastSquares", "FISTA", "ADMM", "MLEM", "solve", "power_iteration",
            "implicit_solve"]
@@ -197,18 +207,16 @@ class ADMM(eqx.Module):
     mu : float, optional
         Initial penalty: for a :class:`LeastSquares` problem scaled so that ``max |f̂| = 1``
         (default 0.05); for a :class:`~nlosjax.wiener_priors.WienerPriorProblem`, relative to
-        its unit Tikhonov term (default 100: about 200 steps to rtol 1e-4 on the simulations of
-        ``benchmarks/bench_priors.py``, against 500+ at 10 or 1000; the methods pass 30 with
-        ``relax=1.8``).
+        its unit Tikhonov term (default 100; the step counts measured for other values are in
+        the ``gram-admm`` method's docstring, :mod:`nlosjax.regularized`).
     adapt : bool
         Residual balancing (Boyd et al. §3.4.1): ``mu`` doubles when the primal residual is 10×
         the dual one and halves in the opposite case (scaled duals rescaled to match).
     relax : float
         Over-relaxation α ∈ (0, 2) (Boyd et al. §3.4.3), for a
-        :class:`~nlosjax.wiener_priors.WienerPriorProblem`: with α = 1.8 and ``mu=30`` ADMM met
-        rtol 1e-3 in 32–38 steps on four simulations, 1 % from the converged volume, against
-        54–77 steps and 4–6 % at α = 1, ``mu=100`` (the demo scene and three scenes of
-        ``benchmarks/bench_priors.py``).
+        :class:`~nlosjax.wiener_priors.WienerPriorProblem` (the methods run 1.8: with
+        ``mu=100`` it cut the steps to rtol 1e-3 from 62–77 to 54–60 on four simulations and
+        from 144 to 86 on the SU capture).
     """
 
     rtol: float = 1e-4
@@ -222,12 +230,7 @@ class ADMM(eqx.Module):
             return self.mu
         return 100.0 if isinstance(problem, WienerPriorProblem) else 0.05
 
-    @staticmethod
-    def _parts(prior):
-        terms = () if prior is None else (prior.terms if isinstance(prior, Sum) else (prior,))
-        tv = [t for t in terms if isinstance(t, TV)]
-        seps = [t for t in terms if t.separable]
-        return (tv[0] if tv else None), (Sum(*seps) if seps else None)
+    _parts = staticmethod(split_prior)
 
     def _setup(self, problem):
         G = problem.op
@@ -237,16 +240,9 @@ class ADMM(eqx.Module):
         kmax = jnp.max(jnp.abs(G.kernel_hat))
         kmax = jnp.where(kmax > 0, kmax, 1.0)
         K = G.kernel_hat / kmax  # scaled problem: b/kmax, same minimiser in u
-        f = G.fft_shape
-        w = [2.0 - 2.0 * jnp.cos(2 * jnp.pi * jnp.fft.fftfreq(f[0]))[:, None, None],
-             2.0 - 2.0 * jnp.cos(2 * jnp.pi * jnp.fft.fftfreq(f[1]))[None, :, None],
-             2.0 - 2.0 * jnp.cos(2 * jnp.pi * jnp.fft.rfftfreq(f[2]))[None, None, :]]
-        dtd = (w[0] + w[1] + w[2]).astype(problem.b.dtype)  # fftfreq is float64 under x64
-        n = G.vol_shape
-        support = jnp.zeros(f, bool).at[:n[0], :n[1], :n[2]].set(True)
-        # TV counts the differences between neighbours inside the volume only (Neumann, as
-        # priors.TV): a difference that reaches into the padding is left free in its split
-        inner = jnp.stack([support & jnp.roll(support, -1, axis=a) for a in range(3)])
+        f, n = G.fft_shape, G.vol_shape
+        dtd = laplacian_symbol(f, problem.b.dtype)
+        support, inner = volume_masks(f, n)  # TV's free differences: as priors.TV (Neumann)
         window = G._embed(jnp.ones(n, bool))
         b = G._embed(problem.b) / kmax
         return G, K, dtd, (support, inner), window, b, kmax
@@ -261,13 +257,8 @@ class ADMM(eqx.Module):
         k = jnp.conj(K) if conj else K
         return jnp.fft.irfftn(jnp.fft.rfftn(u) * k, s=shape)
 
-    @staticmethod
-    def _grad(u):
-        return jnp.stack([jnp.roll(u, -1, axis=a) - u for a in range(3)])
-
-    @staticmethod
-    def _grad_t(p):
-        return sum(jnp.roll(p[a], 1, axis=a) - p[a] for a in range(3))
+    _grad = staticmethod(circular_gradient)
+    _grad_t = staticmethod(circular_gradient_t)
 
     def init(self, problem: LeastSquares, x0):
         if isinstance(problem, WienerPriorProblem):

@@ -36,7 +36,8 @@ from jaxtyping import Array
 from .gram import GramOperator, wiener_filter, wiener_floor
 from .priors import TV, Prior, Sum
 
-__all__ = ["WienerPriorProblem", "split_prior"]
+__all__ = ["WienerPriorProblem", "split_prior", "circular_gradient", "circular_gradient_t",
+           "volume_masks", "laplacian_symbol"]
 
 
 def split_prior(prior) -> tuple:
@@ -170,24 +171,28 @@ class WienerPriorProblem(eqx.Module):
 
 
 # -- ADMM on J (nlosjax.solvers.ADMM takes this path for a WienerPriorProblem) ------------------
-def _grad(u):
+def circular_gradient(u):
+    """Forward differences along x, y, z on the periodic (padded) grid: ``(3, ...)``."""
     return jnp.stack([jnp.roll(u, -1, axis=a) - u for a in range(3)])
 
 
-def _grad_t(p):
+def circular_gradient_t(p):
+    """The transpose of :func:`circular_gradient`."""
     return sum(jnp.roll(p[a], 1, axis=a) - p[a] for a in range(3))
 
 
-def _masks(problem):
-    f, n = problem.fft_shape, problem.vol_shape
+def volume_masks(fft_shape, vol_shape):
+    """``(vol, inner)``: the volume at the origin of the padded grid, and the differences of
+    :func:`circular_gradient` between neighbours inside it (Neumann, as priors.TV: those that
+    reach into the pad stay free in a TV split)."""
+    f, n = fft_shape, vol_shape
     vol = jnp.zeros(f, bool).at[:n[0], :n[1], :n[2]].set(True)
-    # TV counts the differences between neighbours inside the volume (Neumann, as priors.TV);
-    # the differences that reach into the pad stay free
     inner = jnp.stack([vol & jnp.roll(vol, -1, axis=a) for a in range(3)])
     return vol, inner
 
 
-def _dtd(fft_shape, dtype):
+def laplacian_symbol(fft_shape, dtype):
+    """``rfftn`` symbol of ``circular_gradient_t ∘ circular_gradient`` (``Σ 2 − 2cos ω``)."""
     f = fft_shape
     w = [2.0 - 2.0 * jnp.cos(2 * jnp.pi * jnp.fft.fftfreq(f[0]))[:, None, None],
          2.0 - 2.0 * jnp.cos(2 * jnp.pi * jnp.fft.fftfreq(f[1]))[None, :, None],
@@ -198,7 +203,7 @@ def _dtd(fft_shape, dtype):
 def admm_init(problem: WienerPriorProblem, u0, mu):
     """ADMM's state for ``J`` (splits ``z₁ = u`` for the separable priors, ``z₂ = ∇u`` for
     TV)."""
-    z2 = _grad(u0)
+    z2 = circular_gradient(u0)
     return {"u": u0, "z1": u0, "y1": jnp.zeros_like(u0), "z2": z2, "y2": jnp.zeros_like(z2),
             "res": jnp.asarray(jnp.inf, u0.dtype), "mu": jnp.asarray(mu, u0.dtype),
             "obj": jnp.asarray(jnp.nan, u0.dtype), "k": jnp.asarray(0)}
@@ -209,15 +214,15 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0):
     diagonal after one ``rfftn`` (one FFT pair per step); the z-updates are the priors' proxes
     (separable: per voxel; TV: shrinkage of the differences inside the volume)."""
     tv, seps = split_prior(problem.prior)
-    vol, inner = _masks(problem)
+    vol, inner = volume_masks(problem.fft_shape, problem.vol_shape)
     lam, mu = problem.lam, c["mu"]
     f = problem.fft_shape
     K = problem.kernel_hat
     r = c["z1"] - c["y1"]
     den = jnp.abs(K) ** 2 / lam + 1.0 + mu
     if tv is not None:
-        r = r + _grad_t(c["z2"] - c["y2"])
-        den = den + mu * _dtd(f, r.dtype)
+        r = r + circular_gradient_t(c["z2"] - c["y2"])
+        den = den + mu * laplacian_symbol(f, r.dtype)
     uh = (jnp.conj(K) * problem.b_hat / lam + mu * jnp.fft.rfftn(r)) / den
     u = jnp.fft.irfftn(uh, s=f)
     # over-relaxation (Boyd et al. §3.4.3): the z- and dual updates see α·u + (1 − α)·z_prev
@@ -225,7 +230,7 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0):
     v1 = ur + c["y1"]
     z1 = v1 if seps is None else jnp.where(vol, seps.prox(v1, 1.0 / mu), v1)
     if tv is not None:
-        gu = _grad(u)
+        gu = circular_gradient(u)
         gr = relax * gu + (1.0 - relax) * c["z2"]
         v2 = gr + c["y2"]
         k = jnp.asarray(tv.weight, u.dtype) / mu

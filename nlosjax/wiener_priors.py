@@ -122,7 +122,10 @@ class WienerPriorProblem(eqx.Module):
         return val, g
 
     def data_term(self, u):
-        return self.value_and_grad(u)[0]
+        """The data term alone: one ``rfftn`` (the objective history needs no gradient)."""
+        w = _rfft_weights(self.fft_shape, u.dtype)
+        r = self.kernel_hat * jnp.fft.rfftn(u) - self.b_hat
+        return 0.5 * jnp.sum(w * jnp.abs(r) ** 2) / self.lam + 0.5 * jnp.vdot(u, u).real
 
     def gradient(self, u):
         return self.value_and_grad(u)[1]

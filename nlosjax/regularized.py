@@ -290,7 +290,7 @@ def _gram_admm(meas, grid, *, falloff=False, interp="linear", kernel="sampled", 
 
     ``mu``: the penalty relative to the unit Tikhonov term; ``relax``: over-relaxation
     (Boyd et al. §3.4.3); ``adapt``: residual balancing (§3.4.1). Measured (2 cores), steps to
-    rtol 1e-3: ``mu=100, relax=1.8`` (default) 54–60 on four simulations and 86 on the SU
+    rtol 1e-3: ``mu=100, relax=1.8`` (default) 48–60 on four simulations and 86 on the SU
     capture; ``mu=30, relax=1.8`` 32–38 and 185; ``mu=100, relax=1`` 62–77 and 144.
     """
     return _gram_regularised("gram-admm", meas, grid, dict(

@@ -215,7 +215,7 @@ class ADMM(eqx.Module):
     relax : float
         Over-relaxation α ∈ (0, 2) (Boyd et al. §3.4.3), for a
         :class:`~nlosjax.wiener_priors.WienerPriorProblem` (the methods run 1.8: with
-        ``mu=100`` it cut the steps to rtol 1e-3 from 62–77 to 54–60 on four simulations and
+        ``mu=100`` it cut the steps to rtol 1e-3 from 62–77 to 48–60 on four simulations and
         from 144 to 86 on the SU capture).
     """
 

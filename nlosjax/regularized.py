@@ -244,9 +244,12 @@ def _gram_regularised(method, meas, grid, opts, timer):
 
 _PRIOR_DOC = """
 
-    Solves the Wiener problem with priors on the albedo (:mod:`nlosjax.wiener_priors`)::
+    Solves the Wiener problem with priors (:mod:`nlosjax.wiener_priors`)::
 
-        min 1/(2λ)‖C′Dx − b′‖² + ½‖Dx‖² + ι(x ≥ 0) + l1·‖x‖₁ + tv·TV(x)
+        min 1/(2λ)‖C′u − b′‖² + ½‖u‖² + ι(u ≥ 0) + l1·‖u‖₁ + tv·TV(u)
+
+    on the padded grid, ``u`` the albedo times the Gram's depth weight (the priors act on it
+    inside the volume; the pad is free).
 
     ``λ`` is ``gcv_scale`` (default 1, :data:`GCV_SCALE`) times GCV's λ on the
     backprojection (``snr="gcv"``), or ``1/snr`` for a number; ``l1`` and ``tv`` are
@@ -285,8 +288,7 @@ def _gram_admm(meas, grid, *, falloff=False, interp="linear", kernel="sampled", 
                gcv_scale=GCV_SCALE, boundary="edge", taper=0.5, fast_bp="auto",
                kernel_options=None, pair_chunk=None, timer=None):
     """Regularised Gram deconvolution by ADMM: the u-update exact in the Fourier domain (one
-    FFT pair per step), separable priors exact per voxel, TV on ``∇(Dx)/D`` (exact across
-    x and y; along z up to the depth weight's change over one voxel).
+    FFT pair per step), the separable priors' and TV's updates exact in their splits.
 
     ``mu``: the penalty relative to the unit Tikhonov term; ``relax``: over-relaxation
     (Boyd et al. §3.4.3); ``adapt``: residual balancing (§3.4.1). Measured (2 cores), steps to

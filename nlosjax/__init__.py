@@ -16,8 +16,8 @@ _EXPORTS = {
     "VolumeGrid": "nlosjax.geometry",
     "Measurement": "nlosjax.measurement",
     "forward": "nlosjax.operators",
-    "backproject": "nlosjax.operators",
-    "backproject_data": "nlosjax.operators",
+    "backproject": "nlosjax.backends",
+    "backproject_data": "nlosjax.backends",
     "reconstruct": "nlosjax.planning",
     "Reconstruction": "nlosjax.reconstruction",
     "plan": "nlosjax.planning",
@@ -26,7 +26,7 @@ _EXPORTS = {
     "reachable_bins": "nlosjax.grids",
     "load": "nlosjax.io",
     "save": "nlosjax.io",
-    "memory_budget": "nlosjax.memory",
+    "memory_budget": "nlosjax.budget",
     "MemoryPlanError": "nlosjax.memory",
 }
 

@@ -28,7 +28,7 @@ from .kernels import Kernel, analytic_kernel, fitted_kernel, sampled_kernel
 from .linops import GramLinearOperator, MeasurementOperator
 from .linsolve import cg_normal, lsmr
 from .measurement import Measurement
-from .operators import backproject, backproject_data, forward
+from .operators import SINGLE_DEVICE, Operators
 from .reconstruction import register_method
 
 __all__ = ["cg_normal", "gram_kernel", "wiener", "wiener_lambda", "lambda_info", "gram_cg",
@@ -41,15 +41,16 @@ def _info(d):
 
 
 def gram_kernel(meas: Measurement, grid: VolumeGrid, kernel, *, falloff, interp,
-                kernel_options=None, pair_chunk=None) -> Kernel:
+                kernel_options=None, pair_chunk=None, windows=None) -> Kernel:
     """Resolve ``kernel`` ("sampled", "fitted", "analytic" or a :class:`Kernel`) for this
-    geometry."""
+    geometry; ``windows``: the sampled kernel's PSF backend (:func:`nlosjax.gram.psf_stack`),
+    chosen above the core."""
     if isinstance(kernel, Kernel):
         return kernel
     opts = dict(kernel_options or {})
     if kernel == "sampled":
         return sampled_kernel(meas.scan, meas.time, grid, falloff=falloff, interp=interp,
-                              pair_chunk=pair_chunk, **opts)
+                              pair_chunk=pair_chunk, windows=windows, **opts)
     if kernel == "analytic":
         return analytic_kernel(meas.scan, meas.time, grid, falloff=falloff, interp=interp,
                                **opts)
@@ -85,39 +86,20 @@ def gram_cg(G: GramOperator, b, rtol, max_steps, x0=None, solver="lsmr"):
                      preconditioner=G.precondition)
 
 
-def pair_mesh(data):
-    """``(mesh, pair_axis)`` when ``data`` is sharded over pairs (the full-operator solves then
-    run on :mod:`nlosjax.distributed`'s pair-sharded operators), else ``(None, None)``."""
-    from .distributed.operators import data_pair_axis  # inside: no import cycle
-
-    found = data_pair_axis(data)
-    return (None, None) if found is None else found
-
-
-def full_operators(mesh=None, pair_axis=None):
-    """``(forward, backproject_data, extra options)``: the single-device operators, or the
-    pair-sharded ones on ``mesh`` (same arithmetic, results equal to rounding)."""
-    if mesh is None:
-        return forward, backproject_data, {}
-    from .distributed import operators as D
-
-    return D.forward, D.backproject_data, {"mesh": mesh, "pair_axis": pair_axis}
-
-
 @functools.partial(jax.jit, static_argnames=("interp", "max_steps", "pair_chunk", "solver",
-                                             "mesh", "pair_axis"))
+                                             "operators"))
 def _full_run(scan, time, grid, data, x0, rtol, *, interp, max_steps, pair_chunk, solver,
-              mesh=None, pair_axis=None):
+              operators=SINGLE_DEVICE):
     # module level, geometry as arguments: repeated calls reuse the compiled solve
-    forward, backproject_data, extra = full_operators(mesh, pair_axis)
-    opts = dict(falloff=True, interp=interp, pair_chunk=pair_chunk, **extra)
+    forward, backproject_data = operators.forward, operators.backproject_data
+    opts = dict(falloff=True, interp=interp, pair_chunk=pair_chunk)
     x_like = jnp.zeros(grid.shape, data.dtype)
 
     def A(x):
         return forward(scan, time, grid, x, **opts)
 
     if solver == "lsmr":
-        if mesh is None:  # A with its hand-written exact transpose (the backprojection)
+        if operators.single_device:  # A with its hand-written exact transpose
             A = MeasurementOperator(scan, time, grid, falloff=True, interp=interp,
                                     pair_chunk=pair_chunk, dtype=data.dtype)
         return lsmr(A, data, x_like, rtol=rtol, max_steps=max_steps, x0=x0)
@@ -130,17 +112,17 @@ def _full_run(scan, time, grid, data, x0, rtol, *, interp, max_steps, pair_chunk
 
 
 def full_cg(meas: Measurement, grid: VolumeGrid, *, interp="linear", rtol=1e-4, max_steps=50,
-            pair_chunk=None, x0=None, solver="lsmr"):
+            pair_chunk=None, x0=None, solver="lsmr", operators: Operators = SINGLE_DEVICE):
     """Least squares ``argmin ‖i − A ρ‖`` (problem P1, falloff on); returns ``(ρ, info)``.
 
     A forward model and a backprojection every iteration; ``solver`` as :func:`gram_cg`
-    (``"cg"``: plain CG on ``AᵀA ρ = Aᵀi``). With ``meas.data`` sharded over pairs
-    (:func:`nlosjax.distributed.shard_measurement`) both operators run pair-sharded on its mesh.
+    (``"cg"``: plain CG on ``AᵀA ρ = Aᵀi``). ``operators``: the implementations they run on
+    (:class:`nlosjax.operators.Operators`); for data sharded over pairs the stage-by-stage run
+    passes :func:`nlosjax.distributed.pair_operators` (:func:`nlosjax.backends.operators_for`).
     """
-    mesh, pair_axis = pair_mesh(meas.data)
     return _full_run(meas.scan, meas.time, grid, meas.data, x0, rtol, interp=interp,
-                     max_steps=int(max_steps), pair_chunk=pair_chunk, solver=solver, mesh=mesh,
-                     pair_axis=pair_axis)
+                     max_steps=int(max_steps), pair_chunk=pair_chunk, solver=solver,
+                     operators=operators)
 
 
 def _check_solver(solver):
@@ -153,10 +135,10 @@ FAST_BP = ("auto", True, False)
 
 
 def gram_backprojection(meas: Measurement, grid: VolumeGrid, *, falloff, interp, pair_chunk,
-                        fast="auto", timer=None):
+                        fast="auto", timer=None, operators: Operators = SINGLE_DEVICE):
     """The right-hand side ``ρ_bp`` of the gram-* methods' stage-by-stage run, and which path
-    computed it: the exact voxel-driven backprojection (sharded over pairs when the data
-    are).
+    computed it: the exact voxel-driven backprojection on ``operators`` (the pair-sharded ones
+    when the stage-by-stage run finds the data sharded over pairs).
 
     The O(n³ log n) confocal backprojection is a backend that :func:`nlosjax.plan` chooses
     (and :func:`nlosjax.reconstruct`, which plans the gram-* methods); the core does not reach
@@ -170,8 +152,8 @@ def gram_backprojection(meas: Measurement, grid: VolumeGrid, *, falloff, interp,
                          "nlosjax.plan (nlosjax.reconstruct plans the gram-* methods); this "
                          "stage-by-stage run (pair-sharded captures) takes the voxel-driven "
                          "one")
-    return timer("backprojection", backproject, meas, grid, falloff=falloff, interp=interp,
-                 pair_chunk=pair_chunk), "voxel"
+    return timer("backprojection", operators.backproject, meas, grid, falloff=falloff,
+                 interp=interp, pair_chunk=pair_chunk), "voxel"
 
 
 def wiener_lambda(G: GramOperator, b, snr, timer):
@@ -231,7 +213,7 @@ def _check_positive(name, v):
 @register_method("gram-wiener")
 def _gram_wiener(meas, grid, *, falloff=False, interp="linear", kernel="sampled", snr="gcv",
                  boundary="edge", taper=0.5, fast_bp="auto", kernel_options=None,
-                 pair_chunk=None, timer=None):
+                 pair_chunk=None, timer=None, operators=SINGLE_DEVICE):
     """One backprojection and a Wiener deconvolution with the Gram kernel.
 
     ``snr``: a number (``λ = 1/snr`` relative to ``max|f̂|²``) or ``"gcv"`` (default): ``λ``
@@ -256,9 +238,11 @@ def _gram_wiener(meas, grid, *, falloff=False, interp="linear", kernel="sampled"
     """
     taper = check_wiener_options(boundary, taper)
     bp, path = gram_backprojection(meas, grid, falloff=falloff, interp=interp,
-                                   pair_chunk=pair_chunk, fast=fast_bp, timer=timer)
+                                   pair_chunk=pair_chunk, fast=fast_bp, timer=timer,
+                                   operators=operators)
     k = timer("kernel", gram_kernel, meas, grid, kernel, falloff=falloff, interp=interp,
-              kernel_options=kernel_options, pair_chunk=pair_chunk)
+              kernel_options=kernel_options, pair_chunk=pair_chunk,
+              windows=operators.psf_windows)
     G = k.operator(grid, dtype=bp.dtype)
     b = bp.astype(G.kernel_hat.real.dtype)
     lam = wiener_lambda(G, b, snr, timer)
@@ -272,13 +256,15 @@ def _gram_wiener(meas, grid, *, falloff=False, interp="linear", kernel="sampled"
 @register_method("gram-cg")
 def _gram_cg(meas, grid, *, falloff=False, interp="linear", kernel="sampled", rtol=1e-4,
              max_steps=50, solver="lsmr", warm_start=None, snr="gcv", fast_bp="auto",
-             kernel_options=None, pair_chunk=None, timer=None):
+             kernel_options=None, pair_chunk=None, timer=None, operators=SINGLE_DEVICE):
     """One backprojection and the least-squares solve of P2 (``warm_start="wiener"``)."""
     rtol = check_cg_options(rtol, solver, warm_start)
     bp, path = gram_backprojection(meas, grid, falloff=falloff, interp=interp,
-                                   pair_chunk=pair_chunk, fast=fast_bp, timer=timer)
+                                   pair_chunk=pair_chunk, fast=fast_bp, timer=timer,
+                                   operators=operators)
     k = timer("kernel", gram_kernel, meas, grid, kernel, falloff=falloff, interp=interp,
-              kernel_options=kernel_options, pair_chunk=pair_chunk)
+              kernel_options=kernel_options, pair_chunk=pair_chunk,
+              windows=operators.psf_windows)
     G = k.operator(grid, dtype=bp.dtype)
     b = bp.astype(G.kernel_hat.real.dtype)
     x0 = None
@@ -295,11 +281,11 @@ def _gram_cg(meas, grid, *, falloff=False, interp="linear", kernel="sampled", rt
 
 @register_method("full-cg")
 def _full_cg(meas, grid, *, interp="linear", rtol=1e-4, max_steps=50, solver="lsmr",
-             pair_chunk=None, timer=None):
+             pair_chunk=None, timer=None, operators=SINGLE_DEVICE):
     """Least squares on A itself: a forward model and a backprojection every iteration."""
     rtol = _check_positive("rtol", rtol)
     rho, info = timer("solve", full_cg, meas, grid, interp=interp, rtol=rtol,
                       max_steps=int(max_steps), pair_chunk=pair_chunk,
-                      solver=_check_solver(solver))
+                      solver=_check_solver(solver), operators=operators)
     return rho, {"options": dict(falloff=True, interp=interp, rtol=rtol, solver=solver,
                                  max_steps=int(max_steps)), **_info(info)}

@@ -81,7 +81,7 @@ def _snap(grid: VolumeGrid, point) -> np.ndarray:
 
 def psf(scan: Scan, time: TimeAxis, grid: VolumeGrid, point, *, falloff: bool = False,
         interp: str = "linear", normalize: bool = True, power: int | None = None,
-        kernel_shape=None, pair_chunk=None, dtype=None, fast_bp: bool | str = False
+        kernel_shape=None, pair_chunk=None, dtype=None, windows=None
         ) -> Float[Array, "kx ky kz"]:
     """Exact Gram column ``AᵀA δ_x`` (``falloff=True``) or ``(A>0)ᵀA δ_x`` (``falloff=False``).
 
@@ -100,11 +100,15 @@ def psf(scan: Scan, time: TimeAxis, grid: VolumeGrid, point, *, falloff: bool = 
     kernel_shape : tuple, optional
         Shape of the kernel grid, odd sizes, centred on the point; default
         :func:`kernel_shape_for`. Kernel voxels not in front of the wall are zero.
-    fast_bp : bool or "auto"
-        ``"auto"``: backproject with the O(n³ log n) confocal backprojection of
-        :mod:`nlosjax.baselines` when it applies (``falloff=False``, confocal grid scan on a
-        planar wall; 2× time oversampling, ~1 % error on a PSF) — the calibration's dominant
-        cost. ``False`` (default): the exact voxel-driven operator, the exact Gram column.
+    windows : callable, optional
+        A backend's backprojection of the PSF windows, e.g. the O(n³ log n) confocal one
+        (:func:`nlosjax.baselines.fastbp.psf_windows`: ``falloff=False``, a confocal lattice
+        on a planar wall; ~1 % error on a PSF at 2× time oversampling), called as
+        ``windows(scan, time, los, kernel_shape, voxel_size, transients, z_min=, interp=,
+        oversample=, dtype=, progress=)`` and returning ``None`` where it does not apply.
+        Default (``None``): the exact voxel-driven operator, the exact Gram column. The core
+        never picks one itself; :func:`nlosjax.plan` does
+        (:func:`nlosjax.backends.psf_windows_for`).
 
     Returns
     -------
@@ -115,28 +119,29 @@ def psf(scan: Scan, time: TimeAxis, grid: VolumeGrid, point, *, falloff: bool = 
         raise ValueError(f"point: expected a 3-vector (m), got shape {tuple(point.shape)}")
     return psf_stack(scan, time, grid, point[None], falloff=falloff, interp=interp,
                      normalize=normalize, power=power, kernel_shape=kernel_shape,
-                     pair_chunk=pair_chunk, dtype=dtype, fast_bp=fast_bp, name="point")[0]
+                     pair_chunk=pair_chunk, dtype=dtype, windows=windows, name="point")[0]
 
 
 def psf_stack(scan: Scan, time: TimeAxis, grid: VolumeGrid, points, *, falloff: bool = False,
               interp: str = "linear", normalize: bool = True, power: int | None = None,
-              kernel_shape=None, pair_chunk=None, dtype=None, fast_bp: bool | str = False,
+              kernel_shape=None, pair_chunk=None, dtype=None, windows=None,
               oversample: float = 2.0, desc: str | None = None, name: str = "points"
               ) -> Float[Array, "n kx ky kz"]:
     """The Gram columns of :func:`psf` at several points, ``(n, kx, ky, kz)``.
 
     Every PSF is backprojected onto a kernel grid of the same shape (layers not in front of
-    the wall set to zero afterwards), so one compiled backprojection serves them all, and the
-    fast confocal path prepares one backprojection for the union of the kernel grids
-    (:func:`nlosjax.baselines.fastbp.fast_backproject_windows`) instead of one per PSF.
+    the wall set to zero afterwards), so one compiled backprojection serves them all; a
+    backend's ``windows`` (the fast confocal one prepares one backprojection for the union of
+    the kernel grids, :func:`nlosjax.baselines.fastbp.psf_windows`) does them all at once.
 
     Parameters
     ----------
     points : (n, 3) array
         PSF positions (m), each snapped to the grid's voxel lattice.
     oversample : float
-        The fast path's ladder nodes per time bin (:func:`nlosjax.baselines.fastbp.
-        fast_backprojector`): 2 (default) ~0.4–1 % error on a PSF, 1 twice as fast at ~1–3 %.
+        Passed to ``windows`` (the fast path's ladder nodes per time bin,
+        :func:`nlosjax.baselines.fastbp.fast_backprojector`): 2 (default) ~0.4–1 % error on a
+        PSF, 1 twice as fast at ~1–3 %.
     desc : str, optional
         Progress bar label (no bar without one).
 
@@ -171,21 +176,9 @@ def psf_stack(scan: Scan, time: TimeAxis, grid: VolumeGrid, points, *, falloff: 
     # is one depth
     first_z = float(z_of[valid].min()) if valid.any() else None
     vals = None
-    if fast_bp and not falloff:
-        from .baselines import fastbp
-
-        # the test reads the scan and the grid's first depth: one voxel at first_z stands in
-        # for every window
-        applies = first_z is not None and fastbp.fast_backprojection_applies(
-            scan, VolumeGrid([0.0, 0.0, first_z - h[2] / 2], [h[0], h[1], first_z + h[2] / 2],
-                             (1, 1, 1)))
-        if applies:
-            vals = fastbp.fast_backproject_windows(scan, time, los, ks, h, datas, z_min=first_z,
-                                                   interp=interp, oversample=oversample,
-                                                   dtype=dtype, progress=bar)
-        elif fast_bp is True:
-            raise ValueError("fast_bp: the fast confocal backprojection does not apply to "
-                             "this scan (confocal grid scan on a planar wall needed)")
+    if windows is not None and not falloff and first_z is not None:
+        vals = windows(scan, time, los, ks, h, datas, z_min=first_z, interp=interp,
+                       oversample=oversample, dtype=dtype, progress=bar)
     if vals is None:
         it = range(len(centres)) if bar is None else bar(range(len(centres)))
         vals = jnp.stack([_voxel_window(scan, time, datas[j], los[j], ks, h, valid[j],

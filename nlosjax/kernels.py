@@ -277,11 +277,18 @@ def rank1(stack):
     return (kernel * sign).reshape(stack.shape[1:]), coef / jnp.where(scale == 0, 1, scale), energy
 
 
+def _windows_name(windows) -> str:
+    """The PSF backend's name in the cache key (a partial names its function)."""
+    if windows is None:
+        return "voxel"
+    fn = getattr(windows, "func", windows)
+    return f"{getattr(fn, '__module__', '')}.{getattr(fn, '__qualname__', repr(fn))}"
+
+
 def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: bool = False,
                    interp: str = "linear", n_samples: int = 3, fractions=None,
                    kernel_shape=None, power: int | None = None, cache=None,
-                   pair_chunk=None, fast_bp: bool | str = "auto",
-                   oversample: float = 1.0) -> Kernel:
+                   pair_chunk=None, windows=None, oversample: float = 1.0) -> Kernel:
     """Kernel from PSFs at ``n_samples³`` points of the grid, aligned, rank-1 (SVD).
 
     Where the setup is mirror-symmetric about the grid's centre (a scan centred on the grid,
@@ -295,9 +302,12 @@ def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: boo
         ``False``: the alternative Gram ``(A>0)ᵀA``; ``True``: ``AᵀA``.
     power : int, optional
         Depth weight ``z^-power``; default :func:`nlosjax.gram.depth_power` (2, 4 or 6).
-    fast_bp : bool or "auto"
-        PSFs by the fast confocal backprojection where it applies (see :func:`psf`); it cut the
-        calibration for the paper's bunny on a 64×64×32 grid from 165 s to 20–40 s here.
+    windows : callable, optional
+        A backend's backprojection of the PSF windows (:func:`nlosjax.gram.psf_stack`), e.g.
+        :func:`nlosjax.baselines.fastbp.psf_windows`, the fast confocal one (it cut the
+        calibration for the paper's bunny on a 64×64×32 grid from 165 s to 20–40 s here);
+        default the exact voxel-driven PSFs. :func:`nlosjax.plan` passes the fast one where
+        it applies (``fast_bp="auto"``, :func:`nlosjax.backends.psf_windows_for`).
     oversample : float
         The fast PSFs' ladder nodes per time bin (:func:`nlosjax.gram.psf_stack`). 1 (default,
         the backprojection's own): the kernel within 0.8 % of the exact PSFs' on a 32×32 scan
@@ -320,7 +330,7 @@ def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: boo
     q = depth_power(scan, falloff) if power is None else int(power)
     opts = dict(kind="sampled", falloff=bool(falloff), interp=interp, n=int(n_samples),
                 fractions=None if fractions is None else list(map(float, fractions)), ks=ks,
-                power=q, fast_bp=str(fast_bp), oversample=float(oversample))
+                power=q, windows=_windows_name(windows), oversample=float(oversample))
     folder = _resolve_cache(cache)
     key = _geometry_key(scan, time, grid, **opts)
     hit = _load_cached(folder, key)
@@ -334,7 +344,7 @@ def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: boo
         sym = tuple(s_ for s_ in sym if s_ != "xy")
     reps, how = _orbits(n_samples, sym)
     computed = psf_stack(scan, time, grid, pts[reps], falloff=falloff, interp=interp, power=q,
-                         kernel_shape=ks, pair_chunk=pair_chunk, fast_bp=fast_bp,
+                         kernel_shape=ks, pair_chunk=pair_chunk, windows=windows,
                          oversample=oversample, desc="kernel PSFs")
     stack = jnp.stack([_apply_op(computed[r], t, fx, fy) for r, t, fx, fy in how])
     kernel, coef, energy = rank1(stack)

@@ -21,7 +21,9 @@ laser leg is computed once per laser and reused over all sensors.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -31,7 +33,8 @@ from . import _validate as V
 from .geometry import Scan, TimeAxis, VolumeGrid
 from .measurement import Measurement
 
-__all__ = ["forward", "backproject", "backproject_data", "check_operator_inputs"]
+__all__ = ["forward", "backproject", "backproject_data", "check_operator_inputs", "Operators",
+           "SINGLE_DEVICE"]
 
 INTERPS = ("nearest", "linear")
 BACKPROJECT_CHUNK = 1  # see benchmarks/bench_operators.py: larger chunks un-fuse the gathers
@@ -407,14 +410,6 @@ def backproject_data(scan: Scan, time: TimeAxis, data, grid: VolumeGrid, *, fall
     if data.shape != (scan.n_pairs, time.n_bins):
         raise ValueError(f"data: expected shape (n_pairs, n_bins) = {(scan.n_pairs, time.n_bins)}"
                          f", got {tuple(data.shape)}")
-    from .distributed.operators import data_pair_axis  # inside: no import cycle
-
-    if data_pair_axis(data) is not None:  # data sharded over pairs: run sharded, as placed
-        from .distributed import operators as _dist
-
-        return _dist.backproject_data(scan, time, data, grid, falloff=falloff, interp=interp,
-                                      cosines=cosines, pair_chunk=pair_chunk,
-                                      voxel_chunk=voxel_chunk, dtype=dtype)
     dtype = _resolve_dtype(data, dtype)
     return _backproject(scan, time, data.astype(dtype), grid, bool(falloff), interp,
                         bool(cosines), BACKPROJECT_CHUNK if pair_chunk is None else int(pair_chunk),
@@ -439,3 +434,50 @@ def backproject(measurement: Measurement, grid: VolumeGrid, *, falloff: bool = T
     return backproject_data(measurement.scan, measurement.time, measurement.data, grid,
                             falloff=falloff, interp=interp, cosines=cosines,
                             pair_chunk=pair_chunk, voxel_chunk=voxel_chunk, dtype=dtype)
+
+
+@dataclasses.dataclass(frozen=True)
+class Operators:
+    """The forward model and backprojection a method runs with.
+
+    :data:`SINGLE_DEVICE` is this module's; a backend supplies sibling implementations of the
+    same two operators with the same signatures and results (to rounding), e.g.
+    :func:`nlosjax.distributed.pair_operators` for data sharded over pairs. The choice is
+    made above the core (:func:`nlosjax.backends.operators_for`), never inside it; frozen and
+    hashable, so a jitted solve takes it as a static argument.
+
+    Attributes
+    ----------
+    forward : callable
+        ``forward(scan, time, grid, albedo, **options) -> (n_pairs, n_bins)``, as :func:`forward`.
+    backproject_data : callable
+        ``backproject_data(scan, time, data, grid, **options) -> (n_x, n_y, n_z)``, as
+        :func:`backproject_data`.
+    name : str
+        What runs them (``info`` reports it).
+    psf_windows : callable, optional
+        The backprojection of a sampled kernel's PSF windows (``windows`` of
+        :func:`nlosjax.gram.psf_stack`); ``None``: the exact voxel-driven one.
+    """
+
+    forward: Callable = forward
+    backproject_data: Callable = backproject_data
+    name: str = "single device"
+    psf_windows: Callable | None = None
+
+    def backproject(self, measurement: Measurement, grid: VolumeGrid, **options):
+        """``Aᵀ·measurement.data`` with these operators (options as :func:`backproject`)."""
+        if not isinstance(measurement, Measurement):
+            raise ValueError(f"measurement: expected a nlosjax.Measurement, got "
+                             f"{type(measurement).__name__}")
+        return self.backproject_data(measurement.scan, measurement.time, measurement.data,
+                                     grid, **options)
+
+    @property
+    def single_device(self) -> bool:
+        """Whether the forward model and backprojection are this module's."""
+        return (self.forward, self.backproject_data) == (forward, backproject_data)
+
+
+#: this module's operators, on the device the arrays live on
+SINGLE_DEVICE = Operators()

@@ -44,13 +44,8 @@ from .grids import bin_data, find_wall_return, reachable_bins
 from .lattice import find_lattice
 from .measurement import Measurement
 from .operators import backproject_data
-from .reconstruction import (
-    Reconstruction,
-    _data_devices,
-    check_measurement,
-    default_method,
-    run_method,
-)
+from .reconstruction import Reconstruction, check_measurement, default_method
+from .staged import _data_devices, check_memory_fits, run_method
 
 __all__ = ["Plan", "plan", "reconstruct", "PURE_METHODS", "default_method"]
 
@@ -337,12 +332,12 @@ class Plan:
 def _options_of(method, options):
     import inspect
 
-    from .reconstruction import METHODS, check_options
+    from .reconstruction import METHODS, RUN_KEYWORDS, check_options
 
     check_options(method, options)
     sig = inspect.signature(METHODS[method])
     full = {k: p.default for k, p in sig.parameters.items()
-            if k not in ("meas", "grid", "timer") and p.default is not inspect.Parameter.empty}
+            if k not in RUN_KEYWORDS and p.default is not inspect.Parameter.empty}
     full.update(options)
     return full
 
@@ -425,7 +420,6 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
     """
     from .reconstruction import (
         aligned_bins,
-        check_memory_fits,
         check_method,
         derived_grid,
         with_time_binning,
@@ -602,12 +596,14 @@ def _fixed_lambda(G, b, snr, arrays) -> float:
 
 
 def _plan_kernel(meas, grid, opts, arrays, info):
+    from .backends import kernel_backend
     from .deconv import gram_kernel
 
     t = _time.perf_counter()
+    kopts, windows = kernel_backend(opts.get("kernel_options"))
     k = gram_kernel(meas, grid, opts["kernel"], falloff=bool(opts["falloff"]),
-                    interp=opts["interp"], kernel_options=opts.get("kernel_options"),
-                    pair_chunk=opts.get("pair_chunk"))
+                    interp=opts["interp"], kernel_options=kopts,
+                    pair_chunk=opts.get("pair_chunk"), windows=windows)
     G = jax.block_until_ready(k.operator(grid, dtype=meas.data.dtype))
     info["time_kernel_s"] = _time.perf_counter() - t
     arrays["G"] = G
@@ -714,7 +710,7 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
     measurement (one compiled program; ``info`` is the plan's, with ``time_plan_s`` — the host
     side: kernel, setup — and ``time_apply_s``, compilation included on a first call). The
     other methods, and captures whose data are sharded over pairs (their sharded backends
-    dispatch eagerly), run stage by stage (:func:`nlosjax.reconstruction.run_method`, each
+    dispatch eagerly), run stage by stage (:func:`nlosjax.staged.run_method`, each
     stage timed).
 
     Parameters
@@ -746,7 +742,7 @@ def reconstruct(measurement: Measurement, grid: VolumeGrid | None = None,
         :func:`nlosjax.memory.device_memory_limit` (``NLOSJAX_DEVICE_MEMORY``, else the
         device's limit, else the host's memory shared among its devices).
     check_memory : bool
-        Estimate the run's peak memory first (:func:`nlosjax.memory.memory_budget`: shapes
+        Estimate the run's peak memory first (:func:`nlosjax.budget.memory_budget`: shapes
         only, no compilation, milliseconds) and refuse it when it exceeds ``memory_limit``.
         ``False`` skips the check.
     backprojection : {"auto", "fast-confocal", "voxel"}

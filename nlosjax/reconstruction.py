@@ -1,11 +1,11 @@
-"""The registry of reconstruction methods and the eager run of one.
+"""The registry of reconstruction methods and the steps every run shares.
 
 Methods register themselves with :func:`register_method`; each takes the (time-cropped)
-measurement, the grid and keyword options and returns ``(albedo, info)``. :func:`run_method`
-adds the grid derivation, the time cropping, the memory check (:mod:`nlosjax.memory`: a
-request that would not fit is refused before it runs), the timings and the options used to
-``info``. :func:`nlosjax.reconstruct` (in :mod:`nlosjax.planning`, above the backends) is a
-plan and its pure apply for the methods that have one, and this eager run for the others.
+measurement, the grid and keyword options and returns ``(albedo, info)``. The steps around
+them (the wall return, the reachable bins, the time binning, the derived grid) are here;
+the runs that choose backends sit above the core: :func:`nlosjax.reconstruct` and
+:func:`nlosjax.plan` (:mod:`nlosjax.planning`) and the stage-by-stage run
+(:func:`nlosjax.staged.run_method`).
 """
 
 from __future__ import annotations
@@ -27,13 +27,11 @@ from .grids import (
     choose_time_binning,
     default_grid,
     find_wall_return,
-    reachable_bins,
 )
 from .measurement import Measurement
-from .memory import device_memory_limit, memory_budget, parse_bytes
-from .operators import backproject
+from .operators import SINGLE_DEVICE
 
-__all__ = ["Reconstruction", "run_method", "register_method", "METHODS", "method_names",
+__all__ = ["Reconstruction", "register_method", "METHODS", "method_names",
            "check_method", "method_options", "default_method"]
 
 METHODS: dict[str, Callable[..., tuple[Any, dict]]] = {}
@@ -67,10 +65,15 @@ def check_method(method) -> str:
     return method
 
 
+#: what a run hands a registered method besides its options: the capture, the grid, the
+#: stage timer, and the operators it runs on (chosen above the core)
+RUN_KEYWORDS = ("meas", "grid", "timer", "operators")
+
+
 def method_options(method) -> set[str]:
     """The option names method ``method`` takes (``reconstruct``'s own keywords excluded)."""
     fn = METHODS[check_method(method)]
-    return set(inspect.signature(fn).parameters) - {"meas", "grid", "timer"}
+    return set(inspect.signature(fn).parameters) - set(RUN_KEYWORDS)
 
 
 def check_options(method, options) -> None:
@@ -140,10 +143,10 @@ def _operator_options(falloff, interp, cosines, pair_chunk):
 
 @register_method("bp")
 def _bp(meas, grid, *, falloff=False, interp="linear", cosines=False, pair_chunk=None,
-        timer=None):
+        timer=None, operators=SINGLE_DEVICE):
     """Backprojection ``Aᵀi`` (``falloff=False``: the alternative ``(A>0)ᵀi``, the default)."""
     opts = _operator_options(falloff, interp, cosines, pair_chunk)
-    vol = timer("backprojection", backproject, meas, grid, **opts)
+    vol = timer("backprojection", operators.backproject, meas, grid, **opts)
     return vol, {"options": opts}
 
 
@@ -159,45 +162,13 @@ def filter_options(filter, sigma, grid: VolumeGrid) -> tuple[dict, float | None]
 
 @register_method("fbp")
 def _fbp(meas, grid, *, falloff=False, interp="linear", cosines=False, pair_chunk=None,
-         filter="laplacian", sigma=None, timer=None):
+         filter="laplacian", sigma=None, timer=None, operators=SINGLE_DEVICE):
     """Filtered backprojection: a named filter (``laplacian``, ``depth``, ``log``) after BP."""
     fopts, sigma = filter_options(filter, sigma, grid)
     opts = _operator_options(falloff, interp, cosines, pair_chunk)
-    vol = timer("backprojection", backproject, meas, grid, **opts)
+    vol = timer("backprojection", operators.backproject, meas, grid, **opts)
     out = timer("filter", apply_filter, filter, vol, grid, **fopts)
     return out, {"options": {**opts, "filter": filter, "sigma": sigma}}
-
-
-def _data_devices(data):
-    """``(device, n_shards)`` of the data: where it lives, and over how many devices it is
-    split (1 for an array on one device, a tracer, or a multi-host array)."""
-    try:
-        sharding = data.sharding
-        devices = sharding.device_set
-    except Exception:  # noqa: BLE001 - tracers and foreign arrays: the default device
-        return None, 1
-    if not devices:
-        return None, 1
-    device = next(iter(devices))
-    replicated = getattr(sharding, "is_fully_replicated", True)
-    return device, 1 if replicated else len(devices)
-
-
-def check_memory_fits(measurement: Measurement, grid: VolumeGrid, bins, method: str,
-                      options: dict, memory_limit=None, grid_derived: bool = False) -> dict:
-    """The memory estimate of running ``method`` on ``measurement`` (bins ``bins``) into
-    ``grid`` as ``info["memory"]``; raises :class:`nlosjax.memory.MemoryPlanError` (naming
-    the remedies) when it exceeds ``memory_limit`` (default: the device's)."""
-    if memory_limit is not None:
-        memory_limit = parse_bytes(memory_limit, "memory_limit")
-    device, n_shards = _data_devices(measurement.data)
-    limit = memory_limit if memory_limit is not None else device_memory_limit(device)
-    time_seen = measurement.time.crop(*bins) if tuple(bins) != (0, measurement.time.n_bins) \
-        else measurement.time
-    return memory_budget(measurement.scan, time_seen, grid, method, options,
-                         dtype=measurement.data.dtype, limit=limit, n_shards=n_shards,
-                         held_bins=measurement.time.n_bins,
-                         grid_derived=grid_derived).check().as_info()
 
 
 def without_wall_return(measurement: Measurement, exclude_wall: bool = True, wall=None):
@@ -267,56 +238,3 @@ def check_measurement(measurement) -> None:
     if not isinstance(measurement, Measurement):
         raise ValueError(
             f"measurement: expected a nlosjax.Measurement, got {type(measurement).__name__}")
-
-
-def run_method(measurement: Measurement, grid: VolumeGrid | None = None,
-               method: str | None = None,
-               *, crop_time: bool = True, max_shape=(128, 128, 128), memory_limit=None,
-               check_memory: bool = True, exclude_wall: bool = True,
-               time_binning=1, **options) -> Reconstruction:
-    """A registered method run eagerly, stage by stage (each stage timed): what
-    :func:`nlosjax.reconstruct` runs for the methods that have no pure plan (the full-operator
-    solves), for ``nmo=True`` and for captures sharded over pairs. The parameters and the
-    result are :func:`nlosjax.reconstruct`'s.
-    """
-    check_measurement(measurement)
-    reason = "asked for"
-    if method is None:
-        method, why = default_method(measurement)
-        reason = f"method=None: {why}"
-    fn = METHODS[check_method(method)]
-    check_options(method, options)
-    if not isinstance(check_memory, bool):
-        raise ValueError(f"check_memory: expected True or False, got {check_memory!r}")
-    if memory_limit is not None:
-        memory_limit = parse_bytes(memory_limit, "memory_limit")
-    timer = _Timer()
-    t_start = _time.perf_counter()
-    measurement, wall = without_wall_return(measurement, exclude_wall)
-    derived = grid is None
-    grid_reason = "asked for"
-    if derived:
-        grid, grid_reason = derived_grid(measurement, wall, max_shape)
-    elif not isinstance(grid, VolumeGrid):
-        raise ValueError(f"grid: expected a nlosjax.VolumeGrid or None, got {type(grid).__name__}")
-    bins = (0, measurement.time.n_bins)
-    if crop_time:
-        bins = reachable_bins(measurement.scan, measurement.time, grid)
-        if bins[1] <= bins[0]:
-            raise ValueError("grid: no time bin of the measurement reaches this grid")
-        bins = aligned_bins(bins, measurement.time, grid, time_binning)
-    memory = None
-    if check_memory:  # before the crop: that copies the transient
-        memory = check_memory_fits(measurement, grid, bins, method, options, memory_limit,
-                                   derived)
-    if bins != (0, measurement.time.n_bins):
-        measurement = measurement.crop_time(*bins)
-    measurement, binning = with_time_binning(measurement, grid, time_binning)
-    albedo, info = fn(measurement, grid, timer=timer, **options)
-    info = {"method": method, "method_reason": reason, "grid_derived": derived,
-            "grid_reason": grid_reason, "time_bins": bins, "time_binning": binning,
-            "wall_return": wall.info() if wall is not None else None,
-            **info,
-            **({} if memory is None else {"memory": memory}),
-            **timer.times, "time_total_s": _time.perf_counter() - t_start}
-    return Reconstruction(albedo=albedo, grid=grid, info=info)

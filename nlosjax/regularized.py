@@ -23,14 +23,13 @@ import jax.numpy as jnp
 from .deconv import (
     _check_positive,
     check_wiener_options,
-    full_operators,
     gram_backprojection,
     gram_kernel,
-    pair_mesh,
     wiener_lambda,
 )
 from .geometry import Scan, TimeAxis, VolumeGrid
 from .gram import GramOperator
+from .operators import SINGLE_DEVICE, Operators
 from .priors import make_prior
 from .reconstruction import register_method
 from .solvers import ADMM, FISTA, MLEM, LeastSquares, power_iteration, solve
@@ -48,18 +47,16 @@ class FullOperator(eqx.Module):
     grid: VolumeGrid
     interp: str = eqx.field(static=True, default="linear")
     pair_chunk: int | None = eqx.field(static=True, default=None)
-    mesh: object = eqx.field(static=True, default=None)  # pair-sharded on it when given
-    pair_axis: str | None = eqx.field(static=True, default=None)
+    # the implementations (pair-sharded ones for data sharded over pairs), chosen above the core
+    operators: Operators = eqx.field(static=True, default=SINGLE_DEVICE)
 
     def __call__(self, x):
-        fwd, _, extra = full_operators(self.mesh, self.pair_axis)
-        return fwd(self.scan, self.time, self.grid, x, falloff=True, interp=self.interp,
-                   pair_chunk=self.pair_chunk, **extra)
+        return self.operators.forward(self.scan, self.time, self.grid, x, falloff=True,
+                                      interp=self.interp, pair_chunk=self.pair_chunk)
 
     def adjoint(self, y):
-        _, bp, extra = full_operators(self.mesh, self.pair_axis)
-        return bp(self.scan, self.time, y, self.grid, falloff=True, interp=self.interp,
-                  pair_chunk=self.pair_chunk, **extra)
+        return self.operators.backproject_data(self.scan, self.time, y, self.grid, falloff=True,
+                                               interp=self.interp, pair_chunk=self.pair_chunk)
 
 
 class _Scaled(eqx.Module):
@@ -216,14 +213,14 @@ def weights_of(opts) -> dict:
                    "solution's peak (nlosjax.wiener_priors)"}
 
 
-def _gram_regularised(method, meas, grid, opts, timer):
+def _gram_regularised(method, meas, grid, opts, timer, operators):
     prior, solver = prior_solver(method, opts)
     b, path = gram_backprojection(meas, grid, falloff=opts["falloff"], interp=opts["interp"],
                                   pair_chunk=opts["pair_chunk"], fast=opts["fast_bp"],
-                                  timer=timer)
+                                  timer=timer, operators=operators)
     k = timer("kernel", gram_kernel, meas, grid, opts["kernel"], falloff=opts["falloff"],
               interp=opts["interp"], kernel_options=opts["kernel_options"],
-              pair_chunk=opts["pair_chunk"])
+              pair_chunk=opts["pair_chunk"], windows=operators.psf_windows)
     G = k.operator(grid, dtype=b.dtype)
     b = b.astype(G.kernel_hat.real.dtype)
     snr = opts["snr"]
@@ -266,7 +263,7 @@ def _gram_fista(meas, grid, *, falloff=False, interp="linear", kernel="sampled",
                 l1=0.0, tv=0.0, tv_isotropic=True, tv_iterations=30, rtol=1e-4, max_steps=200,
                 stepsize="power", warm_start="wiener", snr="gcv", gcv_scale=GCV_SCALE,
                 boundary="edge", taper=0.5, fast_bp="auto", kernel_options=None,
-                pair_chunk=None, timer=None):
+                pair_chunk=None, timer=None, operators=SINGLE_DEVICE):
     """Regularised Gram deconvolution by FISTA (the priors' prox exact, TV by FGP).
 
     FISTA steps ``λ/(1 + λ)`` on this problem (its curvature spans the Tikhonov term and the
@@ -278,7 +275,7 @@ def _gram_fista(meas, grid, *, falloff=False, interp="linear", kernel="sampled",
         tv_isotropic=tv_isotropic, tv_iterations=tv_iterations, rtol=rtol, max_steps=max_steps,
         stepsize=stepsize, warm_start=warm_start, snr=snr, gcv_scale=gcv_scale,
         boundary=boundary, taper=taper,
-        fast_bp=fast_bp, kernel_options=kernel_options, pair_chunk=pair_chunk), timer)
+        fast_bp=fast_bp, kernel_options=kernel_options, pair_chunk=pair_chunk), timer, operators)
 
 
 @register_method("gram-admm")
@@ -286,7 +283,7 @@ def _gram_admm(meas, grid, *, falloff=False, interp="linear", kernel="sampled", 
                l1=0.0, tv=0.0, tv_isotropic=True, tv_iterations=30, rtol=1e-3, max_steps=300,
                mu=100.0, adapt=False, relax=1.8, warm_start="wiener", snr="gcv",
                gcv_scale=GCV_SCALE, boundary="edge", taper=0.5, fast_bp="auto",
-               kernel_options=None, pair_chunk=None, timer=None):
+               kernel_options=None, pair_chunk=None, timer=None, operators=SINGLE_DEVICE):
     """Regularised Gram deconvolution by ADMM: the u-update exact in the Fourier domain (one
     FFT pair per step), the separable priors' and TV's updates exact in their splits.
 
@@ -300,7 +297,7 @@ def _gram_admm(meas, grid, *, falloff=False, interp="linear", kernel="sampled", 
         tv_isotropic=tv_isotropic, tv_iterations=tv_iterations, rtol=rtol, max_steps=max_steps,
         mu=mu, adapt=adapt, relax=relax, warm_start=warm_start, snr=snr, gcv_scale=gcv_scale,
         boundary=boundary, taper=taper,
-        fast_bp=fast_bp, kernel_options=kernel_options, pair_chunk=pair_chunk), timer)
+        fast_bp=fast_bp, kernel_options=kernel_options, pair_chunk=pair_chunk), timer, operators)
 
 
 _gram_fista.__doc__ += _PRIOR_DOC
@@ -309,10 +306,11 @@ _gram_admm.__doc__ += _PRIOR_DOC
 
 @register_method("full-fista")
 def _full_fista(meas, grid, *, interp="linear", nonneg=True, l1=0.0, tv=0.0, tv_isotropic=True,
-                tv_iterations=30, rtol=1e-4, max_steps=50, pair_chunk=None, timer=None):
+                tv_iterations=30, rtol=1e-4, max_steps=50, pair_chunk=None, timer=None,
+                operators=SINGLE_DEVICE):
     """The same priors on the full operator A (a forward model and a backprojection per step)."""
     prior = _prior(nonneg, l1, tv, tv_isotropic, tv_iterations)
-    A = FullOperator(meas.scan, meas.time, grid, interp, pair_chunk, *pair_mesh(meas.data))
+    A = FullOperator(meas.scan, meas.time, grid, interp, pair_chunk, operators)
     solver = FISTA(rtol=_check_positive("rtol", rtol), max_steps=int(max_steps))
     x, sol = timer("solve", _solve_regularised, A, meas.data, prior, solver)
     return x, {"options": dict(falloff=True, interp=interp, nonneg=nonneg, l1=l1, tv=tv,
@@ -331,7 +329,7 @@ def _poisson_run(A, data, dark, prior, solver):
 
 @register_method("full-poisson")
 def _full_poisson(meas, grid, *, interp="linear", dark=None, l1=0.0, rtol=1e-4, max_steps=50,
-                  pair_chunk=None, timer=None):
+                  pair_chunk=None, timer=None, operators=SINGLE_DEVICE):
     """Poisson likelihood with dark counts on the full operator, x ≥ 0, by EM (MLEM).
 
     ``dark``: expected dark + background counts per bin (scalar or (n_pairs, n_bins)); default
@@ -350,7 +348,7 @@ def _full_poisson(meas, grid, *, interp="linear", dark=None, l1=0.0, rtol=1e-4, 
     if float(l1) < 0:
         raise ValueError(f"l1: expected a non-negative weight, got {l1}")
     prior = make_prior(nonneg=True, l1=float(l1))
-    A = FullOperator(meas.scan, meas.time, grid, interp, pair_chunk, *pair_mesh(meas.data))
+    A = FullOperator(meas.scan, meas.time, grid, interp, pair_chunk, operators)
     solver = MLEM(rtol=_check_positive("rtol", rtol), max_steps=int(max_steps))
 
     x, sol = timer("solve", _poisson_run, A, data, dark, prior, solver)

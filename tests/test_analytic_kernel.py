@@ -132,7 +132,7 @@ def test_five_d_kernel_matches_the_exact_gram_column_up_to_the_wall_share():
 def test_against_the_sampled_kernel_on_a_large_wall():
     scan, t, grid = _large_confocal(m=48)
     ks = (9, 9, 7)
-    S = sampled_kernel(scan, t, grid, falloff=True, kernel_shape=ks, cache=False, fast_bp=False)
+    S = sampled_kernel(scan, t, grid, falloff=True, kernel_shape=ks, cache=False)
     A = analytic_kernel(scan, t, grid, falloff=True, kernel_shape=ks)
     assert S.info["energy_fraction"] > 0.99
     assert _corr(S.values, A.values) > 0.98

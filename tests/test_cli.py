@@ -61,10 +61,11 @@ def test_exit_codes_are_distinct_and_documented_everywhere(capsys):
 
 
 def test_exceptions_map_to_their_exit_codes():
+    from nlosjax.budget import memory_budget
     from nlosjax.config.schema import ConfigError
     from nlosjax.device import DeviceError
     from nlosjax.io import FormatError
-    from nlosjax.memory import MemoryPlanError, memory_budget
+    from nlosjax.memory import MemoryPlanError
 
     plan = memory_budget(nj.Scan.confocal(np.zeros((1, 3))), nj.TimeAxis(0, 0.01, 8),
                          nj.VolumeGrid([0, 0, 1], [1, 1, 2], (2, 2, 2)), "bp", limit=1)

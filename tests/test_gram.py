@@ -11,6 +11,7 @@ from scipy.signal import convolve
 
 import nlosjax as nj
 from nlosjax import gram, kernels
+from nlosjax.backends import psf_windows_for
 from nlosjax.deconv import cg_normal, full_cg, gram_cg
 from nlosjax.testing import check_adjoint
 
@@ -69,6 +70,7 @@ def test_psf_stack_is_the_psfs_one_by_one_with_one_compiled_backprojection(monke
     the fast path prepares one backprojection for the windows' union."""
     from nlosjax.baselines import fastbp
 
+    FAST = psf_windows_for(True)
     grid = nj.VolumeGrid([-0.1, -0.1, 0.02], [0.1, 0.1, 0.22], (4, 4, 5))
     pts = np.array([[0.0, 0.0, 0.06], [0.05, -0.05, 0.14], [-0.05, 0.0, 0.18]])
     ks = (7, 7, 9)
@@ -78,7 +80,7 @@ def test_psf_stack_is_the_psfs_one_by_one_with_one_compiled_backprojection(monke
         np.testing.assert_allclose(stack[j], one, rtol=0, atol=0)  # the same arithmetic
     assert np.all(stack[0, :, :, :3] == 0) and stack[0, :, :, 4].max() > 0  # behind the wall
     before = fastbp._apply_window._cache_size()
-    fast = np.asarray(gram.psf_stack(SCAN, TIME, grid, pts, kernel_shape=ks, fast_bp=True))
+    fast = np.asarray(gram.psf_stack(SCAN, TIME, grid, pts, kernel_shape=ks, windows=FAST))
     assert fastbp._apply_window._cache_size() - before <= 1  # one program for the 3 windows
     assert np.all(fast[0, :, :, :3] == 0)
     # the union's ladder keeps the fast path's error (2x oversampled): ~1 %, and next to the
@@ -88,7 +90,7 @@ def test_psf_stack_is_the_psfs_one_by_one_with_one_compiled_backprojection(monke
         assert err < bound, (j, err)
     # past the union's size limit every window gets a plan of its own: the same PSFs
     monkeypatch.setattr(fastbp, "WINDOWS_UNION_MAX_BYTES", 0)
-    own = np.asarray(gram.psf_stack(SCAN, TIME, grid, pts, kernel_shape=ks, fast_bp=True))
+    own = np.asarray(gram.psf_stack(SCAN, TIME, grid, pts, kernel_shape=ks, windows=FAST))
     assert np.all(own[0, :, :, :3] == 0)
     for j, bound in enumerate((0.1, 1e-2, 1e-2)):
         err = np.linalg.norm(own[j] - stack[j]) / np.linalg.norm(stack[j])
@@ -181,11 +183,11 @@ def test_sampled_kernel_from_one_psf_per_mirror_orbit_equals_all_27(monkeypatch,
                                                                     expect, computed):
     scan = nj.Scan.confocal(nj.Scan.grid((shift, 0.0), 0.6, (16, 16)), grid_shape=(16, 16))
     grid = nj.VolumeGrid([-0.1, -0.1, 0.3], [0.1, 0.1, 0.5], shape)
-    k = kernels.sampled_kernel(scan, TIME, grid, cache=False, fast_bp=False)
+    k = kernels.sampled_kernel(scan, TIME, grid, cache=False)
     assert k.info["symmetries"] == ",".join(expect)
     assert k.info["n_psfs_computed"] == computed
     monkeypatch.setattr(kernels, "_mirror_symmetries", lambda *a: ())
-    full = kernels.sampled_kernel(scan, TIME, grid, cache=False, fast_bp=False)
+    full = kernels.sampled_kernel(scan, TIME, grid, cache=False)
     assert full.info["n_psfs_computed"] == 27
     # the mirrored PSFs are the computed ones to float32 rounding (measured 4e-7)
     a, b = np.asarray(k.values), np.asarray(full.values)
@@ -466,9 +468,12 @@ def test_psf_by_fast_backprojection_matches_the_exact_column():
     scan = nj.Scan.confocal(nj.Scan.grid((0.0, 0.0), 0.6, (16, 16)), grid_shape=(16, 16))
     grid = nj.VolumeGrid([-0.1, -0.1, 0.3], [0.1, 0.1, 0.5], (8, 8, 7))
     exact = gram.psf(scan, TIME, grid, (0.0, 0.0, 0.4))
-    fast = gram.psf(scan, TIME, grid, (0.0, 0.0, 0.4), fast_bp=True)
+    fast = gram.psf(scan, TIME, grid, (0.0, 0.0, 0.4), windows=psf_windows_for(True))
     err = float(jnp.linalg.norm(fast - exact) / jnp.linalg.norm(exact))
     assert err < 1e-2
+    other = nj.Scan.exhaustive(scan.sensor_points[:3], scan.sensor_points[3:9])
     with pytest.raises(ValueError, match="fast_bp"):
-        gram.psf(nj.Scan.exhaustive(scan.sensor_points[:3], scan.sensor_points[3:9]), TIME,
-                 grid, (0.0, 0.0, 0.4), fast_bp=True)
+        gram.psf(other, TIME, grid, (0.0, 0.0, 0.4), windows=psf_windows_for(True))
+    # "auto": the voxel-driven PSF where the fast one does not apply
+    auto = gram.psf(other, TIME, grid, (0.0, 0.0, 0.4), windows=psf_windows_for("auto"))
+    np.testing.assert_array_equal(auto, gram.psf(other, TIME, grid, (0.0, 0.0, 0.4)))

@@ -1,13 +1,16 @@
-"""The package's layering: the core imports no edge, and no module-level import cycle exists.
+"""The package's layering: the core imports no backend and no edge, the backends no planner
+and no edge, and no module-level import cycle exists.
 
-Core: the top-level modules of ``nlosjax`` (physics, operators, Gram, kernels, solvers).
-Backends: ``baselines`` (fast confocal, LCT, f-k) and ``distributed`` (sharded). Above both:
-``planning`` (``nlosjax.planning`` chooses the backend once per capture; it imports the core and the
-backends, no edge, and nothing in the core imports it). Edges: ``io``,
-``simulate``, ``device``, ``config`` and the command line. The core must never import an edge,
-not even inside a function. It still reaches into the backends in a few places (choosing the
-fast or sharded path inside the core); those are listed in ``BACKEND_HOOKS`` and the test fails
-on any new one, so the list can only shrink as the plan moves the choice above the core.
+Core: the top-level modules of ``nlosjax`` (physics, operators, Gram, kernels, solvers, the
+methods on the core operators). Backends: ``baselines`` (fast confocal, LCT, f-k) and
+``distributed`` (sharded): sibling implementations of the core's operators. Above both, the
+planners: ``planning`` (:func:`nlosjax.plan`, :func:`nlosjax.reconstruct`), ``backends`` (which
+implementation runs each stage: pair-sharded operators, the fast PSF windows), ``staged`` (the
+stage-by-stage run) and ``budget`` (the memory model, which sizes the backends); they import
+the core and the backends, no edge, and nothing in the core imports them. Edges: ``io``,
+``simulate``, ``device``, ``config`` and the command line. The core never imports a backend,
+a planner or an edge, not even inside a function: a backend is chosen above it and handed in
+(:class:`nlosjax.operators.Operators`, the ``windows`` of :func:`nlosjax.gram.psf_stack`).
 """
 
 from __future__ import annotations
@@ -18,13 +21,8 @@ from pathlib import Path
 PKG = Path(__file__).resolve().parents[1] / "nlosjax"
 EDGES = {"io", "simulate", "device", "config", "cli", "__main__"}
 BACKENDS = {"baselines", "distributed"}
-PLANNERS = {"planning"}
+PLANNERS = {"planning", "staged", "budget", "backends"}
 # (core module, backend package) pairs that exist today (function-level imports)
-BACKEND_HOOKS = {("gram", "baselines"), ("deconv", "distributed"),
-                 ("operators", "distributed"),
-                 # the memory budget sizes the fast confocal path and LCT/f-k without building
-                 # them; it belongs to the plan once there is one
-                 ("memory", "baselines")}
 
 
 def _module_name(path: Path) -> str:
@@ -62,7 +60,7 @@ def _core_modules():
     return [p for p in sorted(PKG.glob("*.py")) if p.stem not in EDGES | PLANNERS | {"__init__"}]
 
 
-def test_the_core_imports_no_edge_and_no_new_backend():
+def test_the_core_imports_no_backend_no_planner_and_no_edge():
     bad, hooks = [], set()
     for path in _core_modules():
         for mod in _imports(path, top_level_only=False):
@@ -74,7 +72,18 @@ def test_the_core_imports_no_edge_and_no_new_backend():
             elif parts[1] in BACKENDS:
                 hooks.add((path.stem, parts[1]))
     assert not bad, bad
-    assert hooks <= BACKEND_HOOKS, f"new core -> backend imports: {hooks - BACKEND_HOOKS}"
+    assert not hooks, f"core -> backend imports (choose the backend above the core): {hooks}"
+
+
+def test_the_backends_import_no_planner_and_no_edge():
+    bad = []
+    for pkg in BACKENDS:
+        for path in sorted((PKG / pkg).rglob("*.py")):
+            for mod in _imports(path, top_level_only=False):
+                parts = mod.split(".")
+                if len(parts) > 1 and parts[1] in EDGES | PLANNERS:
+                    bad.append(f"{path.relative_to(PKG)} imports {mod}")
+    assert not bad, bad
 
 
 def test_the_plan_imports_no_edge():

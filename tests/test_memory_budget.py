@@ -1,5 +1,6 @@
-"""The memory budget (nlosjax.memory): refusals before anything runs, from Python, ``nlosjax
-reconstruct`` and ``nlosjax run``; the estimate is conservative against XLA's own analysis."""
+"""The memory budget (nlosjax.budget; its units, limit and error in nlosjax.memory): refusals
+before anything runs, from Python, ``nlosjax reconstruct`` and ``nlosjax run``; the estimate is
+conservative against XLA's own analysis."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 
 import nlosjax as nj
+from nlosjax import budget as B
 from nlosjax import memory as M
 from nlosjax.cli import ExitCode, main
 
@@ -42,7 +44,7 @@ def test_parse_bytes_names_the_field():
     ("fk", "fewer time bins"), ("lct", "a coarser scan"), ("gram-wiener", "a smaller grid")])
 def test_a_512_scan_of_4096_bins_into_512_cubed_is_refused_in_milliseconds(method, remedy):
     t0 = time.perf_counter()
-    b = M.memory_budget(BIG_SCAN, BIG_TIME, BIG_GRID, method, dtype=np.float32, limit="24GB")
+    b = B.memory_budget(BIG_SCAN, BIG_TIME, BIG_GRID, method, dtype=np.float32, limit="24GB")
     assert time.perf_counter() - t0 < 5.0  # arithmetic on shapes: no compile, no allocation
     assert not b.fits and b.peak_bytes > 24 * 10**9
     with pytest.raises(M.MemoryPlanError, match="refused before running") as exc:
@@ -56,14 +58,14 @@ def test_a_512_scan_of_4096_bins_into_512_cubed_is_refused_in_milliseconds(metho
 
 
 def test_the_backprojection_of_that_capture_is_refused_under_8gb_with_its_remedies():
-    b = M.memory_budget(BIG_SCAN, BIG_TIME, BIG_GRID, "bp", dtype=np.float32, limit="8GB")
+    b = B.memory_budget(BIG_SCAN, BIG_TIME, BIG_GRID, "bp", dtype=np.float32, limit="8GB")
     assert not b.fits and b.stage == "backprojection"
     # the transient (4 GiB in float32) and its padded copies dominate
     assert b.arrays[0][1] >= 2 * 512 * 512 * 4096 * 4
     text = " | ".join(b.remedies)
     assert "fewer time bins" in text and "sharding over at least 4 devices" in text
     # a pair_chunk of 8 multiplies the working set: pair chunking is named as the remedy
-    c = M.memory_budget(SCAN, TIME, nj.VolumeGrid(GRID.lo, GRID.hi, (256, 256, 256)), "bp",
+    c = B.memory_budget(SCAN, TIME, nj.VolumeGrid(GRID.lo, GRID.hi, (256, 256, 256)), "bp",
                         {"pair_chunk": 8}, dtype=np.float32, limit="2GB")
     assert not c.fits and any(r.startswith("pair chunking: pair_chunk=1") for r in c.remedies)
 
@@ -108,10 +110,10 @@ def test_the_limit_comes_from_the_environment(monkeypatch):
 
 def test_method_options_reach_the_model_even_where_they_share_a_name():
     # LCT's own dtype= option (its computation dtype) is not the data's dtype
-    f32 = M.memory_budget(SCAN, TIME, GRID, "lct", dtype=np.float32)
-    f64 = M.memory_budget(SCAN, TIME, GRID, "lct", {"dtype": "float64"}, dtype=np.float32)
+    f32 = B.memory_budget(SCAN, TIME, GRID, "lct", dtype=np.float32)
+    f64 = B.memory_budget(SCAN, TIME, GRID, "lct", {"dtype": "float64"}, dtype=np.float32)
     assert dict(f64.arrays)[f64.arrays[0][0]] == 2 * dict(f32.arrays)[f32.arrays[0][0]]
-    fewer = M.memory_budget(SCAN, TIME, GRID, "lct", {"n_v": 30}, dtype=np.float32)
+    fewer = B.memory_budget(SCAN, TIME, GRID, "lct", {"n_v": 30}, dtype=np.float32)
     assert fewer.peak_bytes < f32.peak_bytes
 
 
@@ -119,7 +121,7 @@ def test_the_error_is_shared_with_distributed_and_pickles():
     from nlosjax.distributed import MemoryPlanError, device_memory_limit
 
     assert MemoryPlanError is M.MemoryPlanError and device_memory_limit is M.device_memory_limit
-    b = M.memory_budget(SCAN, TIME, GRID, "bp", limit=10)
+    b = B.memory_budget(SCAN, TIME, GRID, "bp", limit=10)
     err = pickle.loads(pickle.dumps(M.MemoryPlanError(b)))
     assert str(err) == b.report() and err.plan == b
 
@@ -133,14 +135,14 @@ def test_the_estimate_bounds_xla_compiled_memory():
     grid = nj.VolumeGrid([-0.2, -0.2, 0.2], [0.2, 0.2, 0.5], (16, 16, 12))
     for scan in (SCAN, nj.Scan.exhaustive(np.asarray(SCAN.sensors)[:4], SCAN.sensors)):
         xla = DM.plan_backproject(scan, TIME, grid, falloff=False, suggest=False)
-        est = M.memory_budget(scan, TIME, grid, "bp", dtype=np.float32)
+        est = B.memory_budget(scan, TIME, grid, "bp", dtype=np.float32)
         assert est.peak_bytes >= xla.peak_bytes, (scan.kind, est.report(), xla.report())
     xla = DM.plan_gram(grid.shape, kernel_shape_for(grid))
-    est = M.memory_budget(SCAN, TIME, grid, "gram-wiener",
+    est = B.memory_budget(SCAN, TIME, grid, "gram-wiener",
                           {"snr": 100.0, "kernel": "analytic"}, dtype=np.float32)
     assert dict(est.stages)["deconvolution"] >= xla.peak_bytes
     xla = DM.plan_lct(SCAN, TIME, suggest=False)
-    est = M.memory_budget(SCAN, TIME, grid, "lct", dtype=np.float32)
+    est = B.memory_budget(SCAN, TIME, grid, "lct", dtype=np.float32)
     assert est.peak_bytes >= xla.peak_bytes
 
 
@@ -163,7 +165,7 @@ def test_the_phasor_estimate_bounds_xla_compiled_memory():
             lambda d, st=st, scan=scan: run_backprojection(st, scan, time, d))
         ma = jax.jit(fn).lower(d).compile().memory_analysis()
         xla = ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes
-        est = M.memory_budget(scan, time, grid, "phasor", dtype=np.float32)
+        est = B.memory_budget(scan, time, grid, "phasor", dtype=np.float32)
         assert est.peak_bytes >= xla, (scan.kind, est.report(), xla)
 
 

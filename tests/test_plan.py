@@ -295,7 +295,7 @@ def test_iterative_priors_plan_jit_and_refuse_a_derivative(capture):
     np.testing.assert_allclose(r.albedo, p(m), rtol=1e-5, atol=1e-6 * float(
         jnp.abs(r.albedo).max()))
     # the same solve as the stage-by-stage run (the eager path a pair-sharded capture takes)
-    from nlosjax.reconstruction import run_method
+    from nlosjax.staged import run_method
 
     eager = run_method(m, GRID, "gram-fista", **opts)
     assert eager.info["iterations"] == r.info["iterations"]

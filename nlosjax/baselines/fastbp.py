@@ -87,7 +87,7 @@ from ._lattice import confocal_lattice, grid_axes_np
 
 __all__ = ["fast_confocal_backproject", "fast_backprojection_applies", "FastBackprojector",
            "fast_backprojector", "fast_backprojection_sizes", "clear_plan_cache", "tensor_axes",
-           "tensor_lattice", "fast_backproject_windows",
+           "tensor_lattice", "fast_backproject_windows", "psf_windows",
            "DEFAULT_OVERSAMPLE"]
 
 DEFAULT_OVERSAMPLE = 1.0
@@ -656,6 +656,28 @@ def fast_backproject_windows(scan: Scan, time: TimeAxis, los, shape, voxel_size,
                           jnp.int32)
     return jnp.stack([_apply_window(plan, depth, jnp.asarray(datas[j], plan.q_ladder.dtype),
                                     offsets[j], shape) for j in it])
+
+
+def psf_windows(scan: Scan, time: TimeAxis, los, shape, voxel_size, datas, *, z_min: float,
+                interp: str = "linear", oversample: float = 2.0, dtype=None, progress=None,
+                required: bool = False):
+    """The PSF windows of a sampled kernel by the fast backprojection
+    (:func:`fast_backproject_windows`), or ``None`` where it does not apply to this scan
+    (:func:`fast_backprojection_applies`: a confocal lattice on a planar wall) — the
+    ``windows`` backend of :func:`nlosjax.gram.psf_stack`. ``required=True`` raises instead
+    of returning ``None`` (``fast_bp=True``)."""
+    h = np.asarray(voxel_size, np.float64)
+    # the test reads the scan and the windows' first depth: one voxel at z_min stands in for
+    # every window
+    probe = VolumeGrid([0.0, 0.0, z_min - h[2] / 2], [h[0], h[1], z_min + h[2] / 2], (1, 1, 1))
+    if not fast_backprojection_applies(scan, probe):
+        if required:
+            raise ValueError("fast_bp=True: the fast confocal backprojection does not apply "
+                             "to this scan (a confocal lattice on a planar wall needed)")
+        return None
+    return fast_backproject_windows(scan, time, los, shape, voxel_size, datas, z_min=z_min,
+                                    interp=interp, oversample=oversample, dtype=dtype,
+                                    progress=progress)
 
 
 def windows_share_union(sizes: dict, union_shape, itemsize: int) -> bool:

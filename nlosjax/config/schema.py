@@ -438,7 +438,7 @@ def method_options(name: str) -> list[str]:
                                     f"{', '.join(sorted(reconstruction.METHODS))}")
     fn = reconstruction.METHODS[name]
     params = inspect.signature(fn).parameters.values()
-    named = [p.name for p in params if p.name not in ("meas", "grid", "timer")
+    named = [p.name for p in params if p.name not in reconstruction.RUN_KEYWORDS
              and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
     return named
 
@@ -458,7 +458,7 @@ def option_defaults(name: str) -> dict:
     method_options(name)
     fn = reconstruction.METHODS[name]
     return {p.name: p.default for p in inspect.signature(fn).parameters.values()
-            if p.name not in ("meas", "grid", "timer") and p.default is not p.empty
+            if p.name not in reconstruction.RUN_KEYWORDS and p.default is not p.empty
             and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)}
 
 

@@ -26,7 +26,7 @@ import importlib
 _EXPORTS = {
     "make_mesh": "operators", "shard_measurement": "operators", "data_pair_axis": "operators",
     "choose_strategy": "operators", "forward": "operators", "backproject": "operators",
-    "backproject_data": "operators",
+    "backproject_data": "operators", "pair_operators": "operators",
     "rfftn": "fft", "irfftn": "fft", "fftn": "fft", "ifftn": "fft",
     "lct": "baselines", "fk": "baselines",
     "ShardedGram": "gram", "ShardedADMM": "gram", "shard_volume": "gram", "solve": "gram",

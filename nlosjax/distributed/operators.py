@@ -38,7 +38,7 @@ from ..geometry import Scan, TimeAxis, VolumeGrid
 from ..measurement import Measurement
 
 __all__ = ["make_mesh", "shard_measurement", "data_pair_axis", "choose_strategy", "Strategy",
-           "forward", "backproject", "backproject_data", "STRATEGIES"]
+           "forward", "backproject", "backproject_data", "pair_operators", "STRATEGIES"]
 
 STRATEGIES = ("auto", "pairs", "voxels")
 DEFAULT_AXIS = "d"
@@ -415,3 +415,16 @@ def forward(scan: Scan, time: TimeAxis, grid: VolumeGrid, albedo, *, mesh: Mesh 
     chunk = ops.FORWARD_CHUNK if pair_chunk is None else int(pair_chunk)
     return _fwd_sharded(scan, time, grid, albedo.astype(dtype), mesh, strat.pair_axis,
                         strat.voxel_axis, _opts(falloff, interp, cosines, chunk, voxel_chunk))
+
+
+@functools.lru_cache(maxsize=16)
+def pair_operators(mesh: Mesh, pair_axis: str) -> ops.Operators:
+    """The forward model and backprojection sharded over pairs on ``mesh``'s ``pair_axis``,
+    as a :class:`nlosjax.operators.Operators` (the same arithmetic as one device, results equal
+    to rounding). One object per ``(mesh, pair_axis)``, so jitted solves that take it as a
+    static argument compile once."""
+    _check_axis(mesh, pair_axis, "pair_axis")
+    return ops.Operators(functools.partial(forward, mesh=mesh, pair_axis=pair_axis),
+                         functools.partial(backproject_data, mesh=mesh, pair_axis=pair_axis),
+                         name=f"sharded over pairs on mesh axis {pair_axis!r} "
+                              f"({mesh.devices.size} devices)")

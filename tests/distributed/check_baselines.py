@@ -118,8 +118,8 @@ def check_solve(out, mesh):
 
     # the solve runs the pair-sharded operators (their psum inside the shard_map bodies)
     low = deconv._full_run.lower(scan, time, grid, m8.data, None, 1e-4, interp="linear",
-                                 max_steps=15, pair_chunk=None, solver="lsmr", mesh=mesh,
-                                 pair_axis="d").as_text()
+                                 max_steps=15, pair_chunk=None, solver="lsmr",
+                                 operators=D.pair_operators(mesh, "d")).as_text()
     out["full_cg_lowered"] = [k for k in ("all_reduce", "manual_computation") if k in low]
 
 

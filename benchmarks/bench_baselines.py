@@ -265,7 +265,7 @@ def _load(name, quick):
         grid = lattice_grid(m.scan, m.time, z_range=(0.4, 1.2),
                             voxel_size=0.8 / (32 if quick else 64))
         methods = [(n, o) for n, o in METHODS if n != "lct"] + [
-            ("lct", {"falloff": "retroreflective", "snr": 0.8})]  # the reference's SU setting
+            ("lct", {"radiometric": "retroreflective", "snr": 0.8})]  # the reference's SU setting
         return m, grid, methods
     path = DATA / "conv_nlos" / f"{name}_transient.mat"
     if not path.exists():

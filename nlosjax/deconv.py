@@ -17,7 +17,9 @@ and whether the tolerance was met.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -29,7 +31,9 @@ from .linops import GramLinearOperator, MeasurementOperator
 from .linsolve import cg_normal, lsmr
 from .measurement import Measurement
 from .operators import SINGLE_DEVICE, Operators
+from .options import MethodOptions
 from .reconstruction import register_method
+from .typed import ExtendedFloat
 
 __all__ = ["cg_normal", "gram_kernel", "wiener", "wiener_lambda", "lambda_info", "gram_cg",
            "full_cg"]
@@ -210,10 +214,41 @@ def _check_positive(name, v):
     return v
 
 
-@register_method("gram-wiener")
-def _gram_wiener(meas, grid, *, falloff=False, interp="linear", kernel="sampled", snr="gcv",
-                 boundary="edge", taper=0.5, fast_bp="auto", kernel_options=None,
-                 pair_chunk=None, timer=None, operators=SINGLE_DEVICE):
+@dataclasses.dataclass(frozen=True, eq=False)
+class GramOptions(MethodOptions):
+    """Options every gram-* method shares.
+
+    ``falloff``: the falloff weight in the backprojection, and so the Gram (``False``, the
+    default: the alternative ``(A>0)ᵀA``, paper §4.3; ``True``: ``AᵀA``); ``interp``: the
+    time kernel; ``kernel``: the Gram kernel (``"sampled"``: PSFs of the exact operator,
+    :func:`nlosjax.kernels.sampled_kernel`; ``"analytic"``; ``"fitted"``; or a
+    :class:`nlosjax.kernels.Kernel`), ``kernel_options`` its options; ``fast_bp``: the fast
+    confocal backprojection for the right-hand side (``"auto"``: where it applies; the plan
+    decides, :func:`nlosjax.plan`); ``pair_chunk``: pairs per loop step of the voxel-driven
+    backprojection.
+    """
+
+    falloff: bool = False
+    interp: Literal["nearest", "linear"] = "linear"
+    kernel: Literal["sampled", "fitted", "analytic"] | Kernel = "sampled"
+    fast_bp: bool | Literal["auto"] = "auto"
+    kernel_options: dict[str, Any] | None = None
+    pair_chunk: int | None = None
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class WienerOptions(GramOptions):
+    """Options of ``gram-wiener``: :class:`GramOptions`, ``snr`` (a number: ``λ = 1/snr``;
+    ``"gcv"``, the default: chosen by GCV), ``boundary`` and ``taper`` (how the backprojection
+    continues past the volume's faces)."""
+
+    snr: ExtendedFloat | Literal["gcv"] = "gcv"
+    boundary: Literal["edge", "reflect", "zero"] = "edge"
+    taper: float = 0.5
+
+
+@register_method("gram-wiener", WienerOptions)
+def _gram_wiener(meas, grid, opts: WienerOptions, *, timer, operators=SINGLE_DEVICE):
     """One backprojection and a Wiener deconvolution with the Gram kernel.
 
     ``snr``: a number (``λ = 1/snr`` relative to ``max|f̂|²``) or ``"gcv"`` (default): ``λ``
@@ -236,56 +271,77 @@ def _gram_wiener(meas, grid, *, falloff=False, interp="linear", kernel="sampled"
     11.0 to 4.7 mm, and left no S case worse. The GCV ``λ`` is chosen on the zero-padded
     backprojection either way.
     """
-    taper = check_wiener_options(boundary, taper)
-    bp, path = gram_backprojection(meas, grid, falloff=falloff, interp=interp,
-                                   pair_chunk=pair_chunk, fast=fast_bp, timer=timer,
-                                   operators=operators)
-    k = timer("kernel", gram_kernel, meas, grid, kernel, falloff=falloff, interp=interp,
-              kernel_options=kernel_options, pair_chunk=pair_chunk,
-              windows=operators.psf_windows)
+    taper = check_wiener_options(opts.boundary, opts.taper)
+    bp, path, k = gram_stages(meas, grid, opts, timer, operators)
     G = k.operator(grid, dtype=bp.dtype)
     b = bp.astype(G.kernel_hat.real.dtype)
-    lam = wiener_lambda(G, b, snr, timer)
-    rho = timer("deconvolution", wiener, G, b, lam, boundary, taper)
-    return rho, {"options": dict(falloff=falloff, interp=interp, kernel=k.method, snr=snr,
-                                 boundary=boundary, taper=taper, fast_bp=fast_bp),
-                 "backprojection": path, **lambda_info(G, lam),
-                 "kernel_info": {kk: v for kk, v in k.info.items() if not isinstance(v, list)}}
+    lam = wiener_lambda(G, b, opts.snr, timer)
+    rho = timer("deconvolution", wiener, G, b, lam, opts.boundary, taper)
+    return rho, {"options": opts, "backprojection": path, "kernel": k.method,
+                 **lambda_info(G, lam), "kernel_info": kernel_summary(k)}
 
 
-@register_method("gram-cg")
-def _gram_cg(meas, grid, *, falloff=False, interp="linear", kernel="sampled", rtol=1e-4,
-             max_steps=50, solver="lsmr", warm_start=None, snr="gcv", fast_bp="auto",
-             kernel_options=None, pair_chunk=None, timer=None, operators=SINGLE_DEVICE):
-    """One backprojection and the least-squares solve of P2 (``warm_start="wiener"``)."""
-    rtol = check_cg_options(rtol, solver, warm_start)
-    bp, path = gram_backprojection(meas, grid, falloff=falloff, interp=interp,
-                                   pair_chunk=pair_chunk, fast=fast_bp, timer=timer,
+def kernel_summary(k: Kernel) -> dict:
+    """The kernel's ``info`` without its lists (what a method's ``info["kernel_info"]`` is)."""
+    return {kk: v for kk, v in k.info.items() if not isinstance(v, list)}
+
+
+def gram_stages(meas, grid, opts: GramOptions, timer, operators: Operators = SINGLE_DEVICE):
+    """The stage-by-stage run's backprojection (its path) and kernel for a gram-* method."""
+    bp, path = gram_backprojection(meas, grid, falloff=opts.falloff, interp=opts.interp,
+                                   pair_chunk=opts.pair_chunk, fast=opts.fast_bp, timer=timer,
                                    operators=operators)
-    k = timer("kernel", gram_kernel, meas, grid, kernel, falloff=falloff, interp=interp,
-              kernel_options=kernel_options, pair_chunk=pair_chunk,
-              windows=operators.psf_windows)
+    k = timer("kernel", gram_kernel, meas, grid, opts.kernel, falloff=opts.falloff,
+              interp=opts.interp, kernel_options=opts.kernel_options,
+              pair_chunk=opts.pair_chunk, windows=operators.psf_windows)
+    return bp, path, k
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class GramCGOptions(GramOptions):
+    """Options of ``gram-cg``: :class:`GramOptions`, the solve's ``rtol``, ``max_steps`` and
+    ``solver`` (``"lsmr"``, ``"cg"``), and its start (``warm_start="wiener"``: the Wiener
+    solution at ``snr``'s ``λ``)."""
+
+    rtol: float = 1e-4
+    max_steps: int = 50
+    solver: Literal["lsmr", "cg"] = "lsmr"
+    warm_start: Literal["wiener"] | None = None
+    snr: ExtendedFloat | Literal["gcv"] = "gcv"
+
+
+@register_method("gram-cg", GramCGOptions)
+def _gram_cg(meas, grid, opts: GramCGOptions, *, timer, operators=SINGLE_DEVICE):
+    """One backprojection and the least-squares solve of P2 (``warm_start="wiener"``)."""
+    rtol = check_cg_options(opts.rtol, opts.solver, opts.warm_start)
+    bp, path, k = gram_stages(meas, grid, opts, timer, operators)
     G = k.operator(grid, dtype=bp.dtype)
     b = bp.astype(G.kernel_hat.real.dtype)
     x0 = None
-    if warm_start == "wiener":
-        x0 = timer("warm_start", wiener, G, b, wiener_lambda(G, b, snr, timer))
-    rho, info = timer("deconvolution", gram_cg, G, b, rtol, int(max_steps), x0, solver)
-    return rho, {"options": dict(falloff=falloff, interp=interp, kernel=k.method, rtol=rtol,
-                                 max_steps=int(max_steps), solver=solver,
-                                 warm_start=warm_start, fast_bp=fast_bp),
-                 "backprojection": path,
-                 **_info(info),
-                 "kernel_info": {kk: v for kk, v in k.info.items() if not isinstance(v, list)}}
+    if opts.warm_start == "wiener":
+        x0 = timer("warm_start", wiener, G, b, wiener_lambda(G, b, opts.snr, timer))
+    rho, info = timer("deconvolution", gram_cg, G, b, rtol, opts.max_steps, x0, opts.solver)
+    return rho, {"options": opts, "backprojection": path, "kernel": k.method, **_info(info),
+                 "kernel_info": kernel_summary(k)}
 
 
-@register_method("full-cg")
-def _full_cg(meas, grid, *, interp="linear", rtol=1e-4, max_steps=50, solver="lsmr",
-             pair_chunk=None, timer=None, operators=SINGLE_DEVICE):
+@dataclasses.dataclass(frozen=True, eq=False)
+class FullCGOptions(MethodOptions):
+    """Options of ``full-cg`` (P1 with the falloff on): ``interp``, the solve's ``rtol``,
+    ``max_steps`` and ``solver``, ``pair_chunk``."""
+
+    interp: Literal["nearest", "linear"] = "linear"
+    rtol: float = 1e-4
+    max_steps: int = 50
+    solver: Literal["lsmr", "cg"] = "lsmr"
+    pair_chunk: int | None = None
+
+
+@register_method("full-cg", FullCGOptions)
+def _full_cg(meas, grid, opts: FullCGOptions, *, timer, operators=SINGLE_DEVICE):
     """Least squares on A itself: a forward model and a backprojection every iteration."""
-    rtol = _check_positive("rtol", rtol)
-    rho, info = timer("solve", full_cg, meas, grid, interp=interp, rtol=rtol,
-                      max_steps=int(max_steps), pair_chunk=pair_chunk,
-                      solver=_check_solver(solver), operators=operators)
-    return rho, {"options": dict(falloff=True, interp=interp, rtol=rtol, solver=solver,
-                                 max_steps=int(max_steps)), **_info(info)}
+    rtol = _check_positive("rtol", opts.rtol)
+    rho, info = timer("solve", full_cg, meas, grid, interp=opts.interp, rtol=rtol,
+                      max_steps=opts.max_steps, pair_chunk=opts.pair_chunk,
+                      solver=_check_solver(opts.solver), operators=operators)
+    return rho, {"options": opts, **_info(info)}

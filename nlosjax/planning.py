@@ -330,16 +330,10 @@ class Plan:
 
 
 def _options_of(method, options):
-    import inspect
+    """The method's typed options (:mod:`nlosjax.options`): checked, defaults filled in."""
+    from .reconstruction import options_of
 
-    from .reconstruction import METHODS, RUN_KEYWORDS, check_options
-
-    check_options(method, options)
-    sig = inspect.signature(METHODS[method])
-    full = {k: p.default for k, p in sig.parameters.items()
-            if k not in RUN_KEYWORDS and p.default is not inspect.Parameter.empty}
-    full.update(options)
-    return full
+    return options_of(method, options)
 
 
 def _choose_backprojection(meas, grid, want, falloff, interp, cosines, lat):
@@ -489,7 +483,8 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
     if method in ("lct", "fk"):
         cfg = _plan_lattice_method(method, cropped, grid, opts, arrays, info)
     elif method == "phasor":
-        cfg = _plan_phasor(cropped, grid, opts, info)
+        cfg, wavelength = _plan_phasor(cropped, grid, opts, info)
+        opts = opts.replace(wavelength=wavelength)
     else:
         falloff = bool(opts.get("falloff", False))
         kind, why = _choose_backprojection(cropped, grid, backprojection, falloff,
@@ -502,7 +497,8 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
         elif method == "fbp":
             from .reconstruction import filter_options
 
-            fopts, opts["sigma"] = filter_options(opts["filter"], opts["sigma"], grid)
+            fopts, sigma = filter_options(opts["filter"], opts["sigma"], grid)
+            opts = opts.replace(sigma=sigma)
             cfg = (kind, bcfg, grid, opts["filter"], tuple(sorted(fopts.items())))
         elif method == "gram-wiener":
             cfg = _plan_wiener(kind, bcfg, cropped, grid, opts, arrays, info, lambda_rule)
@@ -516,7 +512,7 @@ def plan(measurement: Measurement, grid: VolumeGrid | None = None, method: str |
         keep = (np.arange(start, stop)[None, :] >= wall.start[:, None])
         arrays["wall_keep"] = jnp.asarray(keep)
     fn = _compile(method, cfg, start, stop, keep is not None, factor)
-    info.update(pure=True, options=dict(opts), time_plan_s=_time.perf_counter() - t_start)
+    info.update(pure=True, options=opts, time_plan_s=_time.perf_counter() - t_start)
     return Plan(method, grid, bins, n_bins, opts, info, fn=fn, arrays=arrays)
 
 
@@ -664,13 +660,12 @@ def _plan_phasor(meas, grid, opts, info):
     st = phasor_setup(meas.scan, meas.time, grid, wavelength=opts["wavelength"],
                       cycles=opts["cycles"], propagation=opts["propagation"],
                       output=opts["output"], dtype=opts.get("dtype"))
-    opts["wavelength"] = st.wavelength
     pinfo = st.info()
     info.update(backprojection=None if st.propagation == "rsd" else "voxel",
                 backprojection_reason=pinfo["propagation_reason"], phasor=pinfo)
     if "fft_shape" in pinfo:
         info["fft_shape"] = pinfo["fft_shape"]
-    return (st, _template(meas.scan), meas.time)
+    return (st, _template(meas.scan), meas.time), float(st.wavelength)
 
 
 def _plan_lattice_method(method, meas, grid, opts, arrays, info):
@@ -683,8 +678,8 @@ def _plan_lattice_method(method, meas, grid, opts, arrays, info):
     info.update(backprojection=None, backprojection_reason=f"{method} resamples the lattice")
     if method == "lct":
         st = lct_setup(meas.scan, meas.time, lat, grid, snr=opts["snr"],
-                       falloff=opts["falloff"], interp=opts["interp"], n_v=opts["n_v"],
-                       dtype=opts.get("dtype"))
+                       falloff=opts["falloff"], radiometric=opts["radiometric"],
+                       interp=opts["interp"], n_v=opts["n_v"], dtype=opts.get("dtype"))
         arrays["lct"] = st.arrays()
         info["fft_shape"] = st.shape
         info["lct"] = st.info()

@@ -11,10 +11,9 @@ the runs that choose backends sit above the core: :func:`nlosjax.reconstruct` an
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import time as _time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal
 
 import jax
 import numpy as np
@@ -30,11 +29,14 @@ from .grids import (
 )
 from .measurement import Measurement
 from .operators import SINGLE_DEVICE
+from .options import MethodOptions
 
-__all__ = ["Reconstruction", "register_method", "METHODS", "method_names",
+__all__ = ["Reconstruction", "register_method", "METHODS", "OPTIONS", "method_names",
+           "options_class", "options_of", "BPOptions", "FBPOptions",
            "check_method", "method_options", "default_method"]
 
 METHODS: dict[str, Callable[..., tuple[Any, dict]]] = {}
+OPTIONS: dict[str, type[MethodOptions]] = {}
 
 # modules that register further methods when imported; one not written yet is skipped
 METHOD_MODULES: tuple[str, ...] = ("nlosjax.deconv", "nlosjax.regularized", "nlosjax.baselines")
@@ -65,24 +67,26 @@ def check_method(method) -> str:
     return method
 
 
-#: what a run hands a registered method besides its options: the capture, the grid, the
-#: stage timer, and the operators it runs on (chosen above the core)
-RUN_KEYWORDS = ("meas", "grid", "timer", "operators")
+def options_class(method) -> type[MethodOptions]:
+    """The typed options class of ``method`` (:mod:`nlosjax.options`)."""
+    return OPTIONS[check_method(method)]
 
 
 def method_options(method) -> set[str]:
     """The option names method ``method`` takes (``reconstruct``'s own keywords excluded)."""
-    fn = METHODS[check_method(method)]
-    return set(inspect.signature(fn).parameters) - set(RUN_KEYWORDS)
+    return set(options_class(method).names())
+
+
+def options_of(method, options=None) -> MethodOptions:
+    """The complete, checked options of a call of ``method`` (defaults filled in); raises
+    ``ValueError`` naming an option ``method`` does not take, or one of the wrong type."""
+    return options_class(method).of(options)
 
 
 def check_options(method, options) -> None:
-    """Raise ``ValueError`` naming the options ``method`` does not take (and those it does)."""
-    accepted = method_options(method)
-    unknown = set(options) - accepted
-    if unknown:
-        raise ValueError(f"options: method {method!r} does not take {sorted(unknown)}; it takes "
-                         f"{sorted(accepted)}")
+    """Raise ``ValueError`` naming the options ``method`` does not take (and those it does), or
+    one whose value has the wrong type."""
+    options_of(method, options)
 
 
 def default_method(measurement: Measurement) -> tuple[str, str]:
@@ -95,11 +99,17 @@ def default_method(measurement: Measurement) -> tuple[str, str]:
                            "scan")
 
 
-def register_method(name: str):
-    """Decorator registering ``fn(measurement, grid, **options) -> (albedo, info)``."""
+def register_method(name: str, options: type[MethodOptions]):
+    """Decorator registering ``fn(measurement, grid, opts, *, timer[, operators]) -> (albedo,
+    info)`` with its typed options class (``opts`` is an instance; ``info["options"]`` is the
+    instance the method ran with, resolved values replaced)."""
+    if not (isinstance(options, type) and issubclass(options, MethodOptions)):
+        raise TypeError(f"options: expected a MethodOptions subclass, got {options!r}")
 
     def deco(fn):
+        options.method = name
         METHODS[name] = fn
+        OPTIONS[name] = options
         return fn
 
     return deco
@@ -137,16 +147,30 @@ class _Timer:
         return out
 
 
-def _operator_options(falloff, interp, cosines, pair_chunk):
-    return dict(falloff=falloff, interp=interp, cosines=cosines, pair_chunk=pair_chunk)
+@dataclasses.dataclass(frozen=True, eq=False)
+class BPOptions(MethodOptions):
+    """Options of ``bp``: those of :func:`nlosjax.backproject`.
+
+    ``falloff``: the falloff weight in the backprojection (``False``, the default: the
+    paper's alternative ``(A>0)ᵀi``); ``interp``: the time kernel; ``cosines``: Lambertian
+    wall cosines; ``pair_chunk``: pairs per loop step (memory).
+    """
+
+    falloff: bool = False
+    interp: Literal["nearest", "linear"] = "linear"
+    cosines: bool = False
+    pair_chunk: int | None = None
+
+    def operator_options(self) -> dict:
+        """The options of :func:`nlosjax.backproject` among these."""
+        return dict(falloff=self.falloff, interp=self.interp, cosines=self.cosines,
+                    pair_chunk=self.pair_chunk)
 
 
-@register_method("bp")
-def _bp(meas, grid, *, falloff=False, interp="linear", cosines=False, pair_chunk=None,
-        timer=None, operators=SINGLE_DEVICE):
+@register_method("bp", BPOptions)
+def _bp(meas, grid, opts: BPOptions, *, timer, operators=SINGLE_DEVICE):
     """Backprojection ``Aᵀi`` (``falloff=False``: the alternative ``(A>0)ᵀi``, the default)."""
-    opts = _operator_options(falloff, interp, cosines, pair_chunk)
-    vol = timer("backprojection", operators.backproject, meas, grid, **opts)
+    vol = timer("backprojection", operators.backproject, meas, grid, **opts.operator_options())
     return vol, {"options": opts}
 
 
@@ -160,15 +184,22 @@ def filter_options(filter, sigma, grid: VolumeGrid) -> tuple[dict, float | None]
     return ({} if sigma is None else {"sigma": sigma}), sigma
 
 
-@register_method("fbp")
-def _fbp(meas, grid, *, falloff=False, interp="linear", cosines=False, pair_chunk=None,
-         filter="laplacian", sigma=None, timer=None, operators=SINGLE_DEVICE):
+@dataclasses.dataclass(frozen=True, eq=False)
+class FBPOptions(BPOptions):
+    """Options of ``fbp``: those of ``bp``, the ``filter`` (``laplacian``, ``depth``, ``log``)
+    and its scale ``sigma`` (m; ``log``'s default two voxels)."""
+
+    filter: str = "laplacian"
+    sigma: float | None = None
+
+
+@register_method("fbp", FBPOptions)
+def _fbp(meas, grid, opts: FBPOptions, *, timer, operators=SINGLE_DEVICE):
     """Filtered backprojection: a named filter (``laplacian``, ``depth``, ``log``) after BP."""
-    fopts, sigma = filter_options(filter, sigma, grid)
-    opts = _operator_options(falloff, interp, cosines, pair_chunk)
-    vol = timer("backprojection", operators.backproject, meas, grid, **opts)
-    out = timer("filter", apply_filter, filter, vol, grid, **fopts)
-    return out, {"options": {**opts, "filter": filter, "sigma": sigma}}
+    fopts, sigma = filter_options(opts.filter, opts.sigma, grid)
+    vol = timer("backprojection", operators.backproject, meas, grid, **opts.operator_options())
+    out = timer("filter", apply_filter, opts.filter, vol, grid, **fopts)
+    return out, {"options": opts.replace(sigma=sigma)}
 
 
 def without_wall_return(measurement: Measurement, exclude_wall: bool = True, wall=None):

@@ -16,23 +16,28 @@ are relative to the unit Tikhonov term at the Wiener solution's peak. Either way
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Any, Literal
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from .deconv import (
+    GramOptions,
     _check_positive,
     check_wiener_options,
-    gram_backprojection,
-    gram_kernel,
+    gram_stages,
     wiener_lambda,
 )
 from .geometry import Scan, TimeAxis, VolumeGrid
 from .gram import GramOperator
 from .operators import SINGLE_DEVICE, Operators
+from .options import MethodOptions
 from .priors import make_prior
 from .reconstruction import register_method
 from .solvers import ADMM, FISTA, MLEM, LeastSquares, power_iteration, solve
+from .typed import ExtendedFloat
 from .wiener_priors import WienerPriorProblem
 
 __all__ = ["FullOperator", "PoissonProblem", "normalised_problem", "solve_regularised",
@@ -215,12 +220,7 @@ def weights_of(opts) -> dict:
 
 def _gram_regularised(method, meas, grid, opts, timer, operators):
     prior, solver = prior_solver(method, opts)
-    b, path = gram_backprojection(meas, grid, falloff=opts["falloff"], interp=opts["interp"],
-                                  pair_chunk=opts["pair_chunk"], fast=opts["fast_bp"],
-                                  timer=timer, operators=operators)
-    k = timer("kernel", gram_kernel, meas, grid, opts["kernel"], falloff=opts["falloff"],
-              interp=opts["interp"], kernel_options=opts["kernel_options"],
-              pair_chunk=opts["pair_chunk"], windows=operators.psf_windows)
+    b, path, k = gram_stages(meas, grid, opts, timer, operators)
     G = k.operator(grid, dtype=b.dtype)
     b = b.astype(G.kernel_hat.real.dtype)
     snr = opts["snr"]
@@ -233,10 +233,8 @@ def _gram_regularised(method, meas, grid, opts, timer, operators):
     rule = "gcv on the backprojection" if isinstance(snr, str) else "1/snr"
     if lambda_factor(opts) != 1.0:
         rule = f"{lambda_factor(opts):g} × {rule}"
-    options = {kk: v for kk, v in opts.items() if kk not in ("kernel_options", "pair_chunk")}
-    options["kernel"] = k.method
-    return x, {"options": options, "backprojection": path, "lambda": float(lam),
-               "lambda_rule": rule, "weights": weights_of(opts), **info}
+    return x, {"options": opts, "backprojection": path, "kernel": k.method,
+               "lambda": float(lam), "lambda_rule": rule, "weights": weights_of(opts), **info}
 
 
 _PRIOR_DOC = """
@@ -258,32 +256,62 @@ _PRIOR_DOC = """
 """
 
 
-@register_method("gram-fista")
-def _gram_fista(meas, grid, *, falloff=False, interp="linear", kernel="sampled", nonneg=True,
-                l1=0.0, tv=0.0, tv_isotropic=True, tv_iterations=30, rtol=1e-4, max_steps=200,
-                stepsize="power", warm_start="wiener", snr="gcv", gcv_scale=GCV_SCALE,
-                boundary="edge", taper=0.5, fast_bp="auto", kernel_options=None,
-                pair_chunk=None, timer=None, operators=SINGLE_DEVICE):
+@dataclasses.dataclass(frozen=True, eq=False)
+class PriorOptions(GramOptions):
+    """Options gram-fista and gram-admm share: :class:`~nlosjax.deconv.GramOptions`, the
+    priors (``nonneg``; ``l1``, ``tv``: weights relative to the unit Tikhonov term at the
+    Wiener solution's peak; ``tv_isotropic``, ``tv_iterations``), the Tikhonov weight's rule
+    (``snr``, ``gcv_scale``), the start (``warm_start``), the boundary (``boundary``,
+    ``taper``) and the stopping rule (``rtol``, ``max_steps``)."""
+
+    nonneg: bool = True
+    l1: float = 0.0
+    tv: float = 0.0
+    tv_isotropic: bool = True
+    tv_iterations: int = 30
+    warm_start: Literal["wiener"] | None = "wiener"
+    snr: ExtendedFloat | Literal["gcv"] = "gcv"
+    gcv_scale: float = GCV_SCALE
+    boundary: Literal["edge", "reflect", "zero"] = "edge"
+    taper: float = 0.5
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FISTAOptions(PriorOptions):
+    """Options of ``gram-fista``: :class:`PriorOptions` and FISTA's ``rtol``, ``max_steps``,
+    ``stepsize`` (``"power"``, ``"backtracking"`` or a number)."""
+
+    rtol: float = 1e-4
+    max_steps: int = 200
+    stepsize: float | Literal["power", "backtracking"] = "power"
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ADMMOptions(PriorOptions):
+    """Options of ``gram-admm``: :class:`PriorOptions` and ADMM's ``rtol``, ``max_steps``,
+    ``mu`` (the penalty relative to the unit Tikhonov term), ``adapt`` (residual balancing)
+    and ``relax`` (over-relaxation in (0, 2))."""
+
+    rtol: float = 1e-3
+    max_steps: int = 300
+    mu: float = 100.0
+    adapt: bool = False
+    relax: float = 1.8
+
+
+@register_method("gram-fista", FISTAOptions)
+def _gram_fista(meas, grid, opts: FISTAOptions, *, timer, operators=SINGLE_DEVICE):
     """Regularised Gram deconvolution by FISTA (the priors' prox exact, TV by FGP).
 
     FISTA steps ``λ/(1 + λ)`` on this problem (its curvature spans the Tikhonov term and the
     data term over ``λ``), so in ``max_steps`` it corrects the Wiener solution along the
     data-dominated directions only; ``gram-admm`` solves the same problem exactly per step.
     """
-    return _gram_regularised("gram-fista", meas, grid, dict(
-        falloff=falloff, interp=interp, kernel=kernel, nonneg=nonneg, l1=l1, tv=tv,
-        tv_isotropic=tv_isotropic, tv_iterations=tv_iterations, rtol=rtol, max_steps=max_steps,
-        stepsize=stepsize, warm_start=warm_start, snr=snr, gcv_scale=gcv_scale,
-        boundary=boundary, taper=taper,
-        fast_bp=fast_bp, kernel_options=kernel_options, pair_chunk=pair_chunk), timer, operators)
+    return _gram_regularised("gram-fista", meas, grid, opts, timer, operators)
 
 
-@register_method("gram-admm")
-def _gram_admm(meas, grid, *, falloff=False, interp="linear", kernel="sampled", nonneg=True,
-               l1=0.0, tv=0.0, tv_isotropic=True, tv_iterations=30, rtol=1e-3, max_steps=300,
-               mu=100.0, adapt=False, relax=1.8, warm_start="wiener", snr="gcv",
-               gcv_scale=GCV_SCALE, boundary="edge", taper=0.5, fast_bp="auto",
-               kernel_options=None, pair_chunk=None, timer=None, operators=SINGLE_DEVICE):
+@register_method("gram-admm", ADMMOptions)
+def _gram_admm(meas, grid, opts: ADMMOptions, *, timer, operators=SINGLE_DEVICE):
     """Regularised Gram deconvolution by ADMM: the u-update exact in the Fourier domain (one
     FFT pair per step), the separable priors' and TV's updates exact in their splits.
 
@@ -292,29 +320,38 @@ def _gram_admm(meas, grid, *, falloff=False, interp="linear", kernel="sampled", 
     rtol 1e-3: ``mu=100, relax=1.8`` (default) 48–60 on four simulations and 86 on the SU
     capture; ``mu=30, relax=1.8`` 32–38 and 185; ``mu=100, relax=1`` 62–77 and 144.
     """
-    return _gram_regularised("gram-admm", meas, grid, dict(
-        falloff=falloff, interp=interp, kernel=kernel, nonneg=nonneg, l1=l1, tv=tv,
-        tv_isotropic=tv_isotropic, tv_iterations=tv_iterations, rtol=rtol, max_steps=max_steps,
-        mu=mu, adapt=adapt, relax=relax, warm_start=warm_start, snr=snr, gcv_scale=gcv_scale,
-        boundary=boundary, taper=taper,
-        fast_bp=fast_bp, kernel_options=kernel_options, pair_chunk=pair_chunk), timer, operators)
+    return _gram_regularised("gram-admm", meas, grid, opts, timer, operators)
 
 
 _gram_fista.__doc__ += _PRIOR_DOC
 _gram_admm.__doc__ += _PRIOR_DOC
 
 
-@register_method("full-fista")
-def _full_fista(meas, grid, *, interp="linear", nonneg=True, l1=0.0, tv=0.0, tv_isotropic=True,
-                tv_iterations=30, rtol=1e-4, max_steps=50, pair_chunk=None, timer=None,
-                operators=SINGLE_DEVICE):
+@dataclasses.dataclass(frozen=True, eq=False)
+class FullFISTAOptions(MethodOptions):
+    """Options of ``full-fista`` (the priors on A, the falloff on): ``interp``, the priors
+    (``nonneg``, ``l1``, ``tv`` absolute, ``tv_isotropic``, ``tv_iterations``), FISTA's
+    ``rtol`` and ``max_steps``, ``pair_chunk``."""
+
+    interp: Literal["nearest", "linear"] = "linear"
+    nonneg: bool = True
+    l1: float = 0.0
+    tv: float = 0.0
+    tv_isotropic: bool = True
+    tv_iterations: int = 30
+    rtol: float = 1e-4
+    max_steps: int = 50
+    pair_chunk: int | None = None
+
+
+@register_method("full-fista", FullFISTAOptions)
+def _full_fista(meas, grid, opts: FullFISTAOptions, *, timer, operators=SINGLE_DEVICE):
     """The same priors on the full operator A (a forward model and a backprojection per step)."""
-    prior = _prior(nonneg, l1, tv, tv_isotropic, tv_iterations)
-    A = FullOperator(meas.scan, meas.time, grid, interp, pair_chunk, operators)
-    solver = FISTA(rtol=_check_positive("rtol", rtol), max_steps=int(max_steps))
+    prior = _prior(opts.nonneg, opts.l1, opts.tv, opts.tv_isotropic, opts.tv_iterations)
+    A = FullOperator(meas.scan, meas.time, grid, opts.interp, opts.pair_chunk, operators)
+    solver = FISTA(rtol=_check_positive("rtol", opts.rtol), max_steps=opts.max_steps)
     x, sol = timer("solve", _solve_regularised, A, meas.data, prior, solver)
-    return x, {"options": dict(falloff=True, interp=interp, nonneg=nonneg, l1=l1, tv=tv,
-                               rtol=rtol, max_steps=int(max_steps)), **_sol_info(sol)}
+    return x, {"options": opts, **_sol_info(sol)}
 
 
 @jax.jit
@@ -327,16 +364,29 @@ def _poisson_run(A, data, dark, prior, solver):
     return sol.value, sol
 
 
-@register_method("full-poisson")
-def _full_poisson(meas, grid, *, interp="linear", dark=None, l1=0.0, rtol=1e-4, max_steps=50,
-                  pair_chunk=None, timer=None, operators=SINGLE_DEVICE):
+@dataclasses.dataclass(frozen=True, eq=False)
+class PoissonOptions(MethodOptions):
+    """Options of ``full-poisson``: ``interp``, ``dark`` (expected dark counts per bin: a
+    number, an ``(n_pairs, n_bins)`` array, or ``None``), ``l1`` (counts), MLEM's ``rtol`` and
+    ``max_steps``, ``pair_chunk``."""
+
+    interp: Literal["nearest", "linear"] = "linear"
+    dark: Any = None
+    l1: float = 0.0
+    rtol: float = 1e-4
+    max_steps: int = 50
+    pair_chunk: int | None = None
+
+
+@register_method("full-poisson", PoissonOptions)
+def _full_poisson(meas, grid, opts: PoissonOptions, *, timer, operators=SINGLE_DEVICE):
     """Poisson likelihood with dark counts on the full operator, x ≥ 0, by EM (MLEM).
 
     ``dark``: expected dark + background counts per bin (scalar or (n_pairs, n_bins)); default
     ``1e-3`` of the mean count (at least 1e-6), a floor that keeps the likelihood finite.
     ``l1`` (absolute, in counts) adds a sparsity term by one-step-late EM.
     """
-    data = meas.data
+    data, dark, l1 = meas.data, opts.dark, opts.l1
     if dark is None:
         dark = jnp.maximum(1e-3 * jnp.mean(data), 1e-6)
     dark = jnp.asarray(dark, data.dtype)
@@ -348,9 +398,9 @@ def _full_poisson(meas, grid, *, interp="linear", dark=None, l1=0.0, rtol=1e-4, 
     if float(l1) < 0:
         raise ValueError(f"l1: expected a non-negative weight, got {l1}")
     prior = make_prior(nonneg=True, l1=float(l1))
-    A = FullOperator(meas.scan, meas.time, grid, interp, pair_chunk, operators)
-    solver = MLEM(rtol=_check_positive("rtol", rtol), max_steps=int(max_steps))
+    A = FullOperator(meas.scan, meas.time, grid, opts.interp, opts.pair_chunk, operators)
+    solver = MLEM(rtol=_check_positive("rtol", opts.rtol), max_steps=opts.max_steps)
 
     x, sol = timer("solve", _poisson_run, A, data, dark, prior, solver)
-    return x, {"options": dict(falloff=True, interp=interp, dark=float(jnp.mean(dark)), l1=l1,
-                               rtol=rtol, max_steps=int(max_steps)), **_sol_info(sol)}
+    # the dark counts it ran with (the default resolved; an array by its mean)
+    return x, {"options": opts.replace(dark=float(jnp.mean(dark))), **_sol_info(sol)}

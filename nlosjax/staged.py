@@ -26,9 +26,9 @@ from .reconstruction import (
     aligned_bins,
     check_measurement,
     check_method,
-    check_options,
     default_method,
     derived_grid,
+    options_of,
     with_time_binning,
     without_wall_return,
 )
@@ -84,7 +84,7 @@ def run_method(measurement: Measurement, grid: VolumeGrid | None = None,
         method, why = default_method(measurement)
         reason = f"method=None: {why}"
     fn = METHODS[check_method(method)]
-    check_options(method, options)
+    opts = options_of(method, options)
     if not isinstance(check_memory, bool):
         raise ValueError(f"check_memory: expected True or False, got {check_memory!r}")
     if memory_limit is not None:
@@ -113,11 +113,10 @@ def run_method(measurement: Measurement, grid: VolumeGrid | None = None,
     measurement, binning = with_time_binning(measurement, grid, time_binning)
     run = {}
     if "operators" in inspect.signature(fn).parameters:  # the methods on the core operators
-        run["operators"], kopts = run_operators(measurement.data,
-                                                options.get("kernel_options"))
-        if "kernel_options" in options:
-            options = {**options, "kernel_options": kopts}
-    albedo, info = fn(measurement, grid, timer=timer, **run, **options)
+        run["operators"], kopts = run_operators(measurement.data, opts.get("kernel_options"))
+        if opts.get("kernel_options") is not None:
+            opts = opts.replace(kernel_options=kopts)
+    albedo, info = fn(measurement, grid, opts, timer=timer, **run)
     info = {"method": method, "method_reason": reason, "grid_derived": derived,
             "grid_reason": grid_reason, "time_bins": bins, "time_binning": binning,
             "wall_return": wall.info() if wall is not None else None,

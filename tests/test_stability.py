@@ -159,5 +159,5 @@ def test_gram_wiener_snr_inf_is_floored_and_finite_on_an_exact_spectral_zero():
     assert r2.info["lambda"] == r2.info["lambda_requested"] == 1e-3
     assert r2.info["lambda_floored"] is False
     for bad in (0.0, -1.0, float("nan"), "loud"):
-        with pytest.raises(ValueError, match="snr: expected a positive number"):
+        with pytest.raises(ValueError, match="snr: expected a (positive )?number"):
             nj.reconstruct(m, grid, method="gram-wiener", kernel=k, snr=bad, fast_bp=False)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -33,6 +34,7 @@ import numpy as np
 
 from ..geometry import VolumeGrid
 from ..measurement import Measurement
+from ..options import MethodOptions
 from ..reconstruction import register_method
 from ._lattice import (
     box_resample,
@@ -223,10 +225,19 @@ def fk(measurement: Measurement, grid: VolumeGrid | None = None, *, falloff: boo
     return st.finish(vol, return_info)
 
 
-@register_method("fk")
-def _fk_method(meas, grid, *, falloff=True, interp="linear", nmo=False, dtype=None,
-               timer=None):
+@dataclasses.dataclass(frozen=True, eq=False)
+class FKOptions(MethodOptions):
+    """Options of ``fk`` (those of :func:`fk`): ``falloff`` (the data carry the model's
+    falloff, undone by the ``t`` scaling), ``interp``, ``nmo``, ``dtype``."""
+
+    falloff: bool = True
+    interp: Literal["nearest", "linear"] = "linear"
+    nmo: bool = False
+    dtype: Any = None
+
+
+@register_method("fk", FKOptions)
+def _fk_method(meas, grid, opts: FKOptions, *, timer):
     """f-k migration (Lindell et al. 2019) of a confocal grid scan, resampled onto the grid."""
-    albedo, info = timer("fk", fk, meas, grid, falloff=falloff, interp=interp, nmo=nmo,
-                         dtype=dtype, return_info=True)
-    return albedo, {"options": dict(falloff=bool(falloff), interp=interp, nmo=nmo), "fk": info}
+    albedo, info = timer("fk", fk, meas, grid, **dict(opts), return_info=True)
+    return albedo, {"options": opts, "fk": info}

@@ -9,9 +9,10 @@ a 3D convolution in ``(x, y, v)`` (O'Toole et al., Eq. 5–8). The reconstructio
 ``cnlos_reconstruction.m``, github.com/computational-imaging/nlos-fk and the LCT code in
 chenyuege/C-NLOS-imaging-based-on-LCT):
 
-1. *radiometric scaling*: multiply by ``t⁴`` for diffuse objects (falloff ``1/r⁴``,
-   ``falloff=True``, the reference's ``isdiffuse``), ``t²`` for retroreflective ones
-   (``falloff="retroreflective"``), nothing with ``falloff=False``;
+1. *radiometric scaling*: undo the falloff the data carry (``falloff=True``, the model's
+   ``1/r⁴`` of :func:`nlosjax.forward`) by multiplying by ``t⁴`` (a diffuse scene, the
+   reference's ``isdiffuse``); ``radiometric="retroreflective"`` multiplies by ``t²``
+   instead, and ``falloff=False`` (or ``radiometric="none"``) by nothing;
 2. *resample* ``t → v = (ct/2)²`` onto ``n_v`` uniform bins, integral-preserving (the
    reference's ``resamplingOperator``: mass of every fine sample, weight ``1/√v``), then pad to
    a ``2N × 2N × 2n_v`` grid;
@@ -36,6 +37,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -43,6 +45,7 @@ import numpy as np
 
 from ..geometry import VolumeGrid
 from ..measurement import Measurement
+from ..options import MethodOptions
 from ..reconstruction import register_method
 from ._kernels import lag_split, lag_values
 from ._lattice import (
@@ -55,21 +58,31 @@ from ._lattice import (
     resolve_dtype,
 )
 
-__all__ = ["lct", "FALLOFFS", "REFERENCE_SNR"]
+__all__ = ["lct", "LCTOptions", "RADIOMETRIC", "REFERENCE_SNR", "radiometric_power"]
 
-FALLOFFS = {True: 2, "diffuse": 2, "retroreflective": 1, False: 0, "none": 0}
-"""Radiometric scaling: ``falloff`` → power ``a`` of ``v = r²`` (``t⁴``: 2, ``t²``: 1)."""
+RADIOMETRIC = {"diffuse": 2, "retroreflective": 1, "none": 0}
+"""Radiometric scaling → power ``a`` of ``v = r²`` (``t⁴``: 2, ``t²``: 1, none: 0)."""
 
 REFERENCE_SNR = {"diffuse": 0.1, "retroreflective": 0.8}
 """The reference codes' SNR: 0.1 with ``isdiffuse`` (nlos-fk), 0.8 without (LCT, "SU")."""
 
 
-def _check_falloff(falloff):
+def radiometric_power(falloff=True, radiometric="auto") -> int:
+    """The power ``a`` of the radiometric scaling ``v^a``: ``radiometric`` when given, else
+    (``"auto"``) the diffuse ``t⁴`` when the data carry the falloff (``falloff=True``) and none
+    without. Raises naming the option."""
+    if not isinstance(falloff, bool):
+        hint = (f" (the {falloff!r} scaling is radiometric={falloff!r})"
+                if falloff in RADIOMETRIC else "")
+        raise ValueError(f"falloff: expected True or False (whether the data carry the "
+                         f"model's 1/r^4 falloff), got {falloff!r}{hint}")
+    if radiometric == "auto":
+        return RADIOMETRIC["diffuse"] if falloff else 0
     try:
-        return FALLOFFS[falloff]
+        return RADIOMETRIC[radiometric]
     except (KeyError, TypeError):
-        raise ValueError(f"falloff: expected True ('diffuse', t^4), 'retroreflective' (t^2) or "
-                         f"False ('none'), got {falloff!r}") from None
+        raise ValueError(f"radiometric: expected 'auto', 'diffuse' (t^4), 'retroreflective' "
+                         f"(t^2) or 'none', got {radiometric!r}") from None
 
 
 def _confocal_input(measurement, nmo, name="measurement"):
@@ -231,10 +244,10 @@ def _interp_and_grid(scan, time, interp, grid):
     return grid
 
 
-def lct_setup(scan, time, lat, grid, *, snr=0.1, falloff=True, interp="linear", n_v=None,
-              dtype=None) -> LCTSetup:
+def lct_setup(scan, time, lat, grid, *, snr=0.1, falloff=True, radiometric="auto",
+              interp="linear", n_v=None, dtype=None) -> LCTSetup:
     """Check the options and prepare an LCT run of a confocal lattice scan (no data needed)."""
-    power = _check_falloff(falloff)
+    power = radiometric_power(falloff, radiometric)
     snr = float(snr)
     if not (math.isfinite(snr) and snr > 0):
         raise ValueError(f"snr: expected a positive number, got {snr}")
@@ -264,8 +277,8 @@ def _pair_sharded(measurement):
 
 
 def lct(measurement: Measurement, grid: VolumeGrid | None = None, *, snr: float = 0.1,
-        falloff=True, interp: str = "linear", n_v: int | None = None, nmo: bool = False,
-        dtype=None, return_info: bool = False):
+        falloff: bool = True, radiometric: str = "auto", interp: str = "linear",
+        n_v: int | None = None, nmo: bool = False, dtype=None, return_info: bool = False):
     """LCT reconstruction of a confocal grid scan, resampled onto ``grid``.
 
     Parameters
@@ -280,8 +293,12 @@ def lct(measurement: Measurement, grid: VolumeGrid | None = None, *, snr: float 
     snr : float
         Wiener SNR (relative to the unit-power PSF). The reference codes use 0.1 with the
         diffuse scaling and 0.8 with the retroreflective one (:data:`REFERENCE_SNR`).
-    falloff : {True, "diffuse", "retroreflective", False, "none"}
-        Radiometric scaling of the transients: ``t⁴`` (diffuse, the default), ``t²``, or none.
+    falloff : bool
+        Whether the data carry the model's falloff (:func:`nlosjax.forward`'s ``falloff``):
+        ``True`` (default) undoes it with the diffuse scaling ``t⁴``, ``False`` scales nothing.
+    radiometric : {"auto", "diffuse", "retroreflective", "none"}
+        The radiometric scaling itself: ``"auto"`` (default) as ``falloff`` says, ``t⁴``,
+        ``t²`` (retroreflective scenes, the reference's SU setting) or none.
     interp : {"linear", "nearest"}
         PSF discretisation: each lateral lag split between its two nearest ``v`` bins, or all
         of it in the nearest one (the reference's ``definePsf``).
@@ -310,20 +327,33 @@ def lct(measurement: Measurement, grid: VolumeGrid | None = None, *, snr: float 
     if _pair_sharded(measurement) is not None:
         from ..distributed.baselines import lct as lct_sharded
 
-        return lct_sharded(measurement, grid, snr=snr, falloff=falloff, interp=interp,
-                           n_v=n_v, nmo=nmo, dtype=dtype, return_info=return_info)
+        return lct_sharded(measurement, grid, snr=snr, falloff=falloff,
+                           radiometric=radiometric, interp=interp, n_v=n_v, nmo=nmo,
+                           dtype=dtype, return_info=return_info)
     measurement, lat = _confocal_input(measurement, nmo)
     st = lct_setup(measurement.scan, measurement.time, lat, grid, snr=snr, falloff=falloff,
-                   interp=interp, n_v=n_v, dtype=dtype)
+                   radiometric=radiometric, interp=interp, n_v=n_v, dtype=dtype)
     R = _lct_core(st.data(measurement), *st.arrays(), st.shape, st.n, st.power)
     return st.finish(R, return_info)
 
 
-@register_method("lct")
-def _lct_method(meas, grid, *, snr=0.1, falloff=True, interp="linear", n_v=None, nmo=False,
-                dtype=None, timer=None):
+@dataclasses.dataclass(frozen=True, eq=False)
+class LCTOptions(MethodOptions):
+    """Options of ``lct`` (those of :func:`lct`): ``snr``, ``falloff`` (the data carry the
+    model's falloff, undone by ``t⁴``), ``radiometric`` (the scaling itself), ``interp``,
+    ``n_v``, ``nmo``, ``dtype``."""
+
+    snr: float = 0.1
+    falloff: bool = True
+    radiometric: Literal["auto", "diffuse", "retroreflective", "none"] = "auto"
+    interp: Literal["nearest", "linear"] = "linear"
+    n_v: int | None = None
+    nmo: bool = False
+    dtype: Any = None
+
+
+@register_method("lct", LCTOptions)
+def _lct_method(meas, grid, opts: LCTOptions, *, timer):
     """LCT (O'Toole et al. 2018) of a confocal grid scan, resampled onto the grid."""
-    albedo, info = timer("lct", lct, meas, grid, snr=snr, falloff=falloff, interp=interp,
-                         n_v=n_v, nmo=nmo, dtype=dtype, return_info=True)
-    return albedo, {"options": dict(snr=float(snr), falloff=falloff, interp=interp,
-                                    n_v=info["n_v"], nmo=nmo), "lct": info}
+    albedo, info = timer("lct", lct, meas, grid, **dict(opts), return_info=True)
+    return albedo, {"options": opts.replace(n_v=info["n_v"]), "lct": info}

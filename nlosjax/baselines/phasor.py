@@ -48,6 +48,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -56,6 +57,7 @@ import numpy as np
 from ..geometry import Scan, TimeAxis, VolumeGrid
 from ..lattice import find_lattice
 from ..measurement import Measurement
+from ..options import MethodOptions
 from ..reconstruction import register_method
 from ._lattice import ConfocalLattice, grid_axes_np, lateral_resample, resolve_dtype
 
@@ -696,13 +698,22 @@ def phasor(measurement: Measurement, grid: VolumeGrid | None = None, *, waveleng
     return (vol, st.info()) if return_info else vol
 
 
-@register_method("phasor")
-def _phasor_method(meas, grid, *, wavelength=None, cycles=DEFAULT_CYCLES, propagation="auto",
-                   output="magnitude", dtype=None, timer=None):
+@dataclasses.dataclass(frozen=True, eq=False)
+class PhasorOptions(MethodOptions):
+    """Options of ``phasor`` (those of :func:`phasor`): ``wavelength`` (m; default from the
+    scan pitch), ``cycles``, ``propagation`` (``"auto"``, ``"rsd"``, ``"backprojection"``),
+    ``output`` (``"magnitude"``, ``"intensity"``, ``"complex"``), ``dtype``."""
+
+    wavelength: float | None = None
+    cycles: float = DEFAULT_CYCLES
+    propagation: Literal["auto", "rsd", "backprojection"] = "auto"
+    output: Literal["magnitude", "intensity", "complex"] = "magnitude"
+    dtype: Any = None
+
+
+@register_method("phasor", PhasorOptions)
+def _phasor_method(meas, grid, opts: PhasorOptions, *, timer):
     """Phasor fields (Liu et al. 2019): the virtual-wave-filtered transients propagated to
     the voxels by fast Rayleigh–Sommerfeld diffraction (or backprojected on any scan)."""
-    vol, info = timer("phasor", phasor, meas, grid, wavelength=wavelength, cycles=cycles,
-                      propagation=propagation, output=output, dtype=dtype, return_info=True)
-    opts = dict(wavelength=info["wavelength_m"], cycles=float(cycles), propagation=propagation,
-                output=output)
-    return vol, {"options": opts, "phasor": info}
+    vol, info = timer("phasor", phasor, meas, grid, **dict(opts), return_info=True)
+    return vol, {"options": opts.replace(wavelength=info["wavelength_m"]), "phasor": info}

@@ -28,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import hashlib
-import inspect
 import itertools
 import json
 import math
@@ -40,6 +39,13 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
+
+from .. import typed
+from ..typed import FieldError
+from ..typed import describe as _describe
+from ..typed import field as _doc
+from ..typed import numbers_in as _numbers_in
+from ..typed import numeric_string as _numeric_string
 
 __all__ = [
     "ConfigError",
@@ -81,9 +87,9 @@ _DEMO_NOISE = _DEMO.noise
 
 
 # ---------------------------------------------------------------------------------------------
-# errors
+# errors and the typed values (nlosjax.typed), raising ConfigError
 # ---------------------------------------------------------------------------------------------
-class ConfigError(ValueError):
+class ConfigError(FieldError):
     """A config that does not validate.
 
     Attributes
@@ -97,236 +103,16 @@ class ConfigError(ValueError):
         The config file.
     """
 
-    def __init__(self, key: str, message: str, source: str | None = None):
-        self.key = key
-        self.message = message
-        self.source = source
-        super().__init__(self._text())
-
-    def _text(self) -> str:
-        parts = [str(self.source)] if self.source else []
-        if self.key:
-            parts.append(self.key)
-        return ": ".join(parts + [self.message])
-
-    def within(self, prefix: str) -> ConfigError:
-        """The same error with ``prefix`` put in front of its key."""
-        if not prefix:
-            return self
-        key = self.key
-        joined = prefix if not key else (f"{prefix}{key}" if key.startswith("[")
-                                         else f"{prefix}.{key}")
-        return ConfigError(joined, self.message, self.source)
-
-    def at(self, source) -> ConfigError:
-        return ConfigError(self.key, self.message, None if source is None else str(source))
-
-
-def _doc(text: str, **kw):
-    """``dataclasses.field`` with a description for the template (``metadata['doc']``)."""
-    meta = {"doc": text}
-    if "parse" in kw:
-        meta["parse"] = kw.pop("parse")
-    return dataclasses.field(metadata=meta, **kw)
-
-
-# ---------------------------------------------------------------------------------------------
-# scalar helpers
-# ---------------------------------------------------------------------------------------------
-_NUMBER = re.compile(r"^[-+]?(\d+(\.\d*)?|\.\d+)([eE][-+]?\d+)?$")
-
-
-def _numeric_string(v):
-    """``'1e6'`` → 1e6 (YAML 1.1 reads exponents without a decimal point as strings)."""
-    if isinstance(v, str) and _NUMBER.match(v.strip()) and any(c in v for c in "eE."):
-        return float(v)
-    return v
-
-
-def _numbers_in(v):
-    """Convert numeric strings inside free-form values (method options, sweep lists)."""
-    if isinstance(v, dict):
-        return {k: _numbers_in(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_numbers_in(x) for x in v]
-    return _numeric_string(v)
-
-
-def _describe(v) -> str:
-    if v is None:
-        return "null"
-    if isinstance(v, bool):
-        return f"a boolean ({str(v).lower()})"
-    if isinstance(v, (int, float)):
-        return f"a number ({v!r})"
-    if isinstance(v, str):
-        return f"a string ({v!r})"
-    if isinstance(v, (list, tuple)):
-        return f"a list of {len(v)} item{'s' * (len(v) != 1)}"
-    if isinstance(v, dict):
-        return f"a mapping with keys {sorted(map(str, v))}"
-    return type(v).__name__
-
-
-def _type_name(tp) -> str:
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if tp is type(None):
-        return "null"
-    if tp is Any:
-        return "any value"
-    if tp in (int, float, bool, str):
-        return {int: "an integer", float: "a number", bool: "true or false",
-                str: "a string"}[tp]
-    if origin is Literal:
-        return "one of " + ", ".join(repr(a) for a in args)
-    if origin in (typing.Union, types.UnionType):
-        return " or ".join(_type_name(a) for a in args)
-    if origin is tuple:
-        item = _type_name(args[0]).removeprefix("an ").removeprefix("a ")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return f"a list of {item}s"
-        return f"a list of {len(args)} {item}s"
-    if origin is dict:
-        return "a mapping"
-    if dataclasses.is_dataclass(tp):
-        return f"a mapping ({tp.__name__})"
-    return str(tp)
-
 
 def _convert(value, tp, key: str):
     """Check and convert a YAML value against a type hint; raise ConfigError naming ``key``."""
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if tp is Any:
-        return _numbers_in(value)
-    if origin in (typing.Union, types.UnionType):
-        if value is None:
-            if type(None) in args:
-                return None
-            raise ConfigError(key, f"expected {_type_name(tp)}, got null")
-        errors = []
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _convert(value, a, key)
-            except ConfigError as exc:
-                errors.append(exc)
-        if len(errors) == 1:
-            raise errors[0]
-        # the most specific message when the value had the right shape for one alternative
-        deep = [e for e in errors if e.key != key]
-        if deep:
-            raise deep[0]
-        raise ConfigError(key, f"expected {_type_name(tp)}, got {_describe(value)}")
-    if value is None:
-        raise ConfigError(key, f"expected {_type_name(tp)}, got null")
-    if tp is bool:
-        if isinstance(value, bool):
-            return value
-        raise ConfigError(key, f"expected true or false, got {_describe(value)}")
-    if tp is int:
-        v = _numeric_string(value)
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise ConfigError(key, f"expected an integer, got {_describe(value)}")
-        if isinstance(v, float):
-            if not (math.isfinite(v) and v == int(v)):
-                raise ConfigError(key, f"expected an integer, got {v!r}")
-            v = int(v)
-        return v
-    if tp is float:
-        v = _numeric_string(value)
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise ConfigError(key, f"expected a number, got {_describe(value)}")
-        v = float(v)
-        if not math.isfinite(v):
-            raise ConfigError(key, f"expected a finite number, got {v!r}")
-        return v
-    if tp is str:
-        if isinstance(value, str):
-            return value
-        raise ConfigError(key, f"expected a string, got {_describe(value)}")
-    if origin is Literal:
-        if isinstance(value, str) and value in args:
-            return value
-        raise ConfigError(key, f"expected one of {', '.join(map(repr, args))}, got "
-                               f"{_describe(value)}")
-    if origin is tuple:
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(key, f"expected {_type_name(tp)}, got {_describe(value)}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(v, args[0], f"{key}[{i}]") for i, v in enumerate(value))
-        if len(value) != len(args):
-            raise ConfigError(key, f"expected {_type_name(tp)}, got {_describe(value)}")
-        return tuple(_convert(v, a, f"{key}[{i}]") for i, (v, a) in
-                     enumerate(zip(value, args, strict=True)))
-    if origin is dict:
-        if not isinstance(value, dict):
-            raise ConfigError(key, f"expected a mapping, got {_describe(value)}")
-        kt, vt = args
-        out = {}
-        for k, v in value.items():
-            if not isinstance(k, str):
-                raise ConfigError(key, f"expected string keys, got the key {k!r}")
-            out[k] = _convert(v, vt, f"{key}.{k}")
-        return out
-    if dataclasses.is_dataclass(tp):
-        return build(tp, value, key)
-    raise TypeError(f"unsupported type in schema: {tp}")  # pragma: no cover
+    return typed.convert(value, tp, key, ConfigError)
 
 
 def build(cls, value, key: str = ""):
-    """Build the frozen dataclass ``cls`` from a YAML mapping, validating every key.
-
-    Parameters
-    ----------
-    cls : dataclass type
-    value : mapping (or, for classes with ``_from_scalar``, a scalar shorthand)
-    key : str
-        Key path of ``value`` in the document (for error messages).
-
-    Raises
-    ------
-    ConfigError
-    """
-    if isinstance(value, cls):
-        return value
-    if not isinstance(value, dict):
-        shorthand = getattr(cls, "_from_scalar", None)
-        if shorthand is not None and value is not None:
-            value = shorthand(value, key)
-        else:
-            raise ConfigError(key, f"expected {_type_name(cls)}, got {_describe(value)}")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
-    for k in value:
-        if not isinstance(k, str) or k not in fields:
-            close = difflib.get_close_matches(str(k), list(fields), n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise ConfigError(f"{key}.{k}" if key else str(k),
-                              f"unknown key{hint}; {key or 'the config'} takes "
-                              f"{', '.join(fields)}")
-    raw_check = getattr(cls, "_check_raw", None)
-    if raw_check is not None:
-        try:
-            raw_check(value)
-        except ConfigError as exc:
-            raise exc.within(key) from None
-    kwargs = {}
-    for name, f in fields.items():
-        sub = f"{key}.{name}" if key else name
-        if name not in value:
-            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-                raise ConfigError(sub, f"missing; expected {_type_name(hints[name])}")
-            continue
-        parse = f.metadata.get("parse")
-        kwargs[name] = (parse(value[name], sub) if parse is not None
-                        else _convert(value[name], hints[name], sub))
-    try:
-        return cls(**kwargs)
-    except ConfigError as exc:
-        raise exc.within(key) from None
+    """Build the frozen dataclass ``cls`` from a YAML mapping, validating every key
+    (:func:`nlosjax.typed.build`); raises :class:`ConfigError`."""
+    return typed.build(cls, value, key, ConfigError)
 
 
 def _positive(key, v, strict=True):
@@ -422,8 +208,8 @@ def _parse_sweep(value, key: str) -> dict:
 # ---------------------------------------------------------------------------------------------
 # methods
 # ---------------------------------------------------------------------------------------------
-def method_options(name: str) -> list[str]:
-    """The option names that reconstruct method ``name`` takes (from its signature).
+def options_class(name: str):
+    """The typed options class of reconstruct method ``name`` (:mod:`nlosjax.options`).
 
     Raises
     ------
@@ -433,33 +219,26 @@ def method_options(name: str) -> list[str]:
     from .. import reconstruction
 
     reconstruction._load_methods()
-    if name not in reconstruction.METHODS:
+    if name not in reconstruction.OPTIONS:
         raise ConfigError("method", f"unknown method {name!r}; registered: "
                                     f"{', '.join(sorted(reconstruction.METHODS))}")
-    fn = reconstruction.METHODS[name]
-    params = inspect.signature(fn).parameters.values()
-    named = [p.name for p in params if p.name not in reconstruction.RUN_KEYWORDS
-             and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
-    return named
+    return reconstruction.OPTIONS[name]
 
 
-def _takes_any_option(name: str) -> bool:
-    """Whether method ``name`` takes ``**options`` (then it checks unknown names itself)."""
-    from .. import reconstruction
-
-    fn = reconstruction.METHODS[name]
-    return any(p.kind == p.VAR_KEYWORD for p in inspect.signature(fn).parameters.values())
+def method_options(name: str) -> list[str]:
+    """The option names that reconstruct method ``name`` takes (its options class's fields)."""
+    return list(options_class(name).names())
 
 
 def option_defaults(name: str) -> dict:
-    """``{option: default}`` of method ``name`` (options without a default are left out)."""
-    from .. import reconstruction
+    """``{option: default}`` of method ``name``."""
+    return options_class(name).defaults()
 
-    method_options(name)
-    fn = reconstruction.METHODS[name]
-    return {p.name: p.default for p in inspect.signature(fn).parameters.values()
-            if p.name not in reconstruction.RUN_KEYWORDS and p.default is not p.empty
-            and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)}
+
+def check_method_options(name: str, options: dict, key: str) -> None:
+    """Check ``options`` (names and types) against method ``name``'s options class; raises
+    :class:`ConfigError` naming ``key.option``."""
+    typed.build(options_class(name), dict(options), key, ConfigError)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -699,10 +478,9 @@ class MethodSpec:
 
     def __post_init__(self):
         accepted = method_options(self.method)
-        free = _takes_any_option(self.method)
         for where, names in (("options", self.options), ("sweep", self.sweep)):
             for k in names:
-                if k not in accepted and not free:
+                if k not in accepted:
                     close = difflib.get_close_matches(k, accepted, n=1)
                     hint = f" (did you mean {close[0]!r}?)" if close else ""
                     raise ConfigError(f"{where}.{k}", f"method {self.method!r} has no option "
@@ -711,6 +489,14 @@ class MethodSpec:
         both = sorted(set(self.options) & set(self.sweep))
         if both:
             raise ConfigError(f"sweep.{both[0]}", "is also set in options; give it in one place")
+        # the values' types, as the method's options class declares them
+        check_method_options(self.method, self.options, "options")
+        for k, values in self.sweep.items():
+            for i, v in enumerate(values):
+                try:
+                    check_method_options(self.method, {**self.options, k: v}, "sweep")
+                except ConfigError as exc:
+                    raise ConfigError(f"sweep.{k}[{i}]", exc.message) from None
 
     @property
     def name(self) -> str:

@@ -149,13 +149,14 @@ def resolve_mesh(measurement, mesh: Mesh | None, axis: str | None):
 
 
 def lct(measurement: Measurement, grid=None, *, mesh: Mesh | None = None,
-        axis: str | None = None, snr: float = 0.1, falloff=True, interp: str = "linear",
-        n_v: int | None = None, nmo: bool = False, dtype=None, return_info: bool = False):
+        axis: str | None = None, snr: float = 0.1, falloff: bool = True,
+        radiometric: str = "auto", interp: str = "linear", n_v: int | None = None,
+        nmo: bool = False, dtype=None, return_info: bool = False):
     """:func:`nlosjax.baselines.lct` with its padded grids sharded over ``axis`` of ``mesh``.
 
     Parameters
     ----------
-    measurement, grid, snr, falloff, interp, n_v, nmo, dtype, return_info
+    measurement, grid, snr, falloff, radiometric, interp, n_v, nmo, dtype, return_info
         As :func:`nlosjax.baselines.lct` (same defaults, same volume to rounding).
     mesh : Mesh, optional
         Default: the mesh the data is sharded over pairs on
@@ -172,7 +173,7 @@ def lct(measurement: Measurement, grid=None, *, mesh: Mesh | None = None,
     mesh, axis = resolve_mesh(measurement, mesh, axis)
     measurement, lat = _confocal_input(measurement, nmo)
     st = lct_setup(measurement.scan, measurement.time, lat, grid, snr=snr, falloff=falloff,
-                   interp=interp, n_v=n_v, dtype=dtype)
+                   radiometric=radiometric, interp=interp, n_v=n_v, dtype=dtype)
     R = lct_sharded_core(st.data(measurement), *st.arrays(), st.shape, st.n, st.power, mesh,
                          axis)
     return _with_devices(st.finish(R, return_info), mesh, axis, return_info)

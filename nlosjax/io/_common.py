@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .._json import to_jsonable  # noqa: F401  (the core's, used by the readers and writers)
+
 __all__ = [
     "C",
     "FormatError",
@@ -204,45 +206,10 @@ def conversions_join(*steps) -> str:
     return "; ".join(s for s in steps if s)
 
 
+
 def dumps(obj) -> str:
     """Compact JSON for metadata values."""
     return json.dumps(obj, separators=(",", ":"), sort_keys=True)
-
-
-def to_jsonable(v):
-    """``v`` as plain JSON values (the safe default for info / metadata dicts).
-
-    Dicts (keys made strings), lists and tuples (as lists) recurse; numpy and JAX scalars and
-    arrays become numbers and nested lists; non-finite floats become ``None`` (strict JSON has
-    no NaN); paths become strings; anything else becomes its ``repr`` — never an error, so a
-    method may put any object into its ``info`` and the file still writes.
-    """
-    import math
-
-    if isinstance(v, dict):
-        return {str(k): to_jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [to_jsonable(x) for x in v]
-    if isinstance(v, (bool, np.bool_)):
-        return bool(v)
-    if isinstance(v, (int, np.integer)):
-        return int(v)
-    if isinstance(v, (float, np.floating)):
-        f = float(v)
-        return f if math.isfinite(f) else None
-    if isinstance(v, np.ndarray) or type(v).__module__.startswith(("jax", "jaxlib")):
-        try:
-            a = np.asarray(v)
-        except Exception:  # a tracer or an object that is no array
-            return repr(v)
-        if a.dtype == object:
-            return repr(v)
-        return to_jsonable(a.item() if a.ndim == 0 else a.tolist())
-    if v is None or isinstance(v, str):
-        return v
-    if isinstance(v, Path):
-        return str(v)
-    return repr(v)
 
 
 def as_path(path) -> Path:

@@ -86,7 +86,7 @@ def test_lct_options_change_the_result(point_capture):
     a = np.asarray(lct(meas, grid, snr=0.1))
     b = np.asarray(lct(meas, grid, snr=10.0))
     c = np.asarray(lct(meas, grid, falloff=False))
-    d = np.asarray(lct(meas, grid, falloff="retroreflective", snr=0.8))
+    d = np.asarray(lct(meas, grid, radiometric="retroreflective", snr=0.8))
     for other in (b, c, d):
         assert not np.allclose(a / a.max(), other / other.max(), atol=1e-3)
         pos, _ = peak_position(other, grid)
@@ -203,7 +203,7 @@ def test_stanford_su_depths(shared_data):
     meas = read_stanford_lct(shared_data("stanford_lct/data_s_u.mat"), **LCT_REFERENCE)
     grid = lattice_grid(meas.scan, meas.time, z_range=(0.3, 1.3), voxel_size=0.01)
     z = grid_axes(grid)[2]
-    for f, kw in ((lct, dict(falloff="retroreflective", snr=0.8)), (fk, {})):
+    for f, kw in ((lct, dict(radiometric="retroreflective", snr=0.8)), (fk, {})):
         vol = np.asarray(f(meas, grid, **kw))
         mip = vol.max(axis=2)
         bright = mip > 0.3 * mip.max()

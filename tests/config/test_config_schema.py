@@ -9,6 +9,7 @@ import pytest
 
 from nlosjax import reconstruction
 from nlosjax.config import schema as S
+from nlosjax.options import MethodOptions
 
 
 def load(text, tmp_path=None, name="cfg.yaml"):
@@ -246,15 +247,25 @@ def test_run_ids_are_stable_and_follow_the_config():
 def test_methods_come_from_the_registry(monkeypatch):
     """A method registered later is accepted; its options come from its signature."""
 
-    def method(meas, grid, *, strength=1.0, timer=None):  # pragma: no cover - never run
+    @dataclasses.dataclass(frozen=True, eq=False)
+    class TestOnlyOptions(MethodOptions):
+        strength: float = 1.0
+
+    def method(meas, grid, opts, *, timer):  # pragma: no cover - never run
         raise AssertionError
 
     reconstruction._load_methods()
     monkeypatch.setitem(reconstruction.METHODS, "test-only-method", method)
+    monkeypatch.setitem(reconstruction.OPTIONS, "test-only-method", TestOnlyOptions)
     lc = load("methods: [{method: test-only-method, sweep: {strength: [1.0, 2.0]}}]")
     assert [r.method.options for r in S.expand(lc)] == [{"strength": 1.0}, {"strength": 2.0}]
     err = error_of("methods: [{method: test-only-method, options: {strenght: 2.0}}]")
     assert "did you mean 'strength'" in err.message
+    # the values' types come from the options class, in options and in sweeps
+    err = error_of("methods: [{method: test-only-method, options: {strength: loud}}]")
+    assert err.key == "methods[0].options.strength" and "expected a number" in err.message
+    err = error_of("methods: [{method: test-only-method, sweep: {strength: [1.0, loud]}}]")
+    assert err.key == "methods[0].sweep.strength[1]" and "expected a number" in err.message
     for name in reconstruction.METHODS:  # every registered method validates
         assert S.expand(load(f"methods: [{name}]"))[0].method.method == name
 

@@ -78,9 +78,9 @@ def check_grid(out, mesh):
     # rows that do not divide the devices (12 x 10 on 8; the spectrum's y-rows padded)
     odd = capture(12, 10)
     out["lct_f64"] = rel(D.lct(odd, other, mesh=mesh, dtype=jnp.float64, interp="nearest",
-                               falloff="retroreflective", snr=0.8),
+                               radiometric="retroreflective", snr=0.8),
                          lct(odd, other, dtype=jnp.float64, interp="nearest",
-                             falloff="retroreflective", snr=0.8))
+                             radiometric="retroreflective", snr=0.8))
     out["fk_f64"] = rel(D.fk(odd, other, mesh=mesh, dtype=jnp.float64, interp="nearest"),
                         fk(odd, other, dtype=jnp.float64, interp="nearest"))
     # the compiled programs: partitioned (one all-to-all per 3-D transform, no all-gather) and

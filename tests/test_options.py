@@ -1,0 +1,89 @@
+"""Typed method options: one frozen class per method, complete in ``info["options"]``, a
+mapping that serialises to JSON, checked names and types; one meaning of ``falloff``."""
+
+from __future__ import annotations
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import nlosjax as nj
+from nlosjax import reconstruction
+from nlosjax._json import to_jsonable
+from nlosjax.baselines.lct import radiometric_power
+from nlosjax.deconv import WienerOptions
+from nlosjax.options import MethodOptions
+
+SCAN = nj.Scan.confocal(nj.Scan.grid((0.0, 0.0), 0.6, (8, 8)))
+TIME = nj.TimeAxis(0.0, 0.01, 140)
+GRID = nj.VolumeGrid([-0.2, -0.2, 0.25], [0.2, 0.2, 0.45], (6, 6, 4))
+
+
+def _capture():
+    rho = np.zeros(GRID.shape, np.float32)
+    rho[2, 3, 1] = 1.0
+    return nj.Measurement(SCAN, TIME, nj.forward(SCAN, TIME, GRID, jnp.asarray(rho)))
+
+
+def test_every_method_has_a_frozen_options_class_of_its_own():
+    names = reconstruction.method_names()
+    assert set(names) == set(reconstruction.OPTIONS)
+    for name in names:
+        cls = reconstruction.OPTIONS[name]
+        assert issubclass(cls, MethodOptions) and cls.method == name
+        opts = cls.of()
+        assert dict(opts) == cls.defaults() and list(opts) == list(cls.names())
+        with pytest.raises(AttributeError):  # frozen
+            opts.__setattr__(cls.names()[0], None)
+        json.dumps(opts.to_json())  # every default serialises
+
+
+def test_options_read_as_a_mapping_and_check_what_they_are_given():
+    o = WienerOptions.of(snr=1e3, kernel_options={"cache": False})
+    assert o["snr"] == 1e3 and o.snr == 1e3 and o == {**WienerOptions.defaults(), "snr": 1e3,
+                                                       "kernel_options": {"cache": False}}
+    assert o.replace(taper=0.25)["taper"] == 0.25 and o["taper"] == 0.5
+    assert WienerOptions.of(snr=np.float32(10)).snr == 10.0  # numpy numbers are numbers
+    assert WienerOptions.of(snr=float("inf")).snr == float("inf")  # λ = 0 asked for
+    with pytest.raises(ValueError, match=r"does not take \['snrr'\]"):
+        WienerOptions.of(snrr=3)
+    with pytest.raises(ValueError, match="gram-wiener.*boundary: expected one of 'edge'"):
+        WienerOptions.of(boundary="mirror")
+    with pytest.raises(ValueError, match="falloff: expected true or false"):
+        WienerOptions.of(falloff=1)
+    with pytest.raises(ValueError, match="taper"):
+        o.replace(taper="wide")
+    with pytest.raises(KeyError):
+        o["nosuch"]
+
+
+def test_info_options_is_the_complete_options_instance():
+    m = _capture()
+    for method, given in (("bp", {}), ("fbp", {"filter": "log"}),
+                          ("gram-wiener", {"kernel": "analytic", "snr": 100.0}),
+                          ("full-cg", {"max_steps": 2})):
+        r = nj.reconstruct(m, GRID, method, **given)
+        opts = r.info["options"]
+        assert isinstance(opts, reconstruction.OPTIONS[method]), method
+        assert set(opts) == set(reconstruction.OPTIONS[method].names())
+        assert all(opts[k] == v for k, v in given.items())
+        json.dumps(to_jsonable(r.info))  # the whole info, options included
+    # resolved values are reported: fbp's log filter scale (two voxels)
+    r = nj.reconstruct(m, GRID, "fbp", filter="log")
+    assert r.info["options"]["sigma"] == pytest.approx(2 * float(np.min(GRID.voxel_size)))
+    with pytest.raises(ValueError, match="interp: expected one of 'nearest', 'linear'"):
+        nj.reconstruct(m, GRID, "bp", interp="cubic")
+
+
+def test_falloff_means_the_model_falloff_and_lct_scaling_has_its_own_keyword():
+    assert radiometric_power(True) == 2 and radiometric_power(False) == 0
+    assert radiometric_power(True, "retroreflective") == 1
+    assert radiometric_power(False, "diffuse") == 2
+    with pytest.raises(ValueError, match="radiometric='retroreflective'"):
+        radiometric_power("retroreflective")
+    with pytest.raises(ValueError, match="radiometric: expected"):
+        radiometric_power(True, "shiny")
+    opts = reconstruction.OPTIONS["lct"].of()
+    assert opts.falloff is True and opts.radiometric == "auto"

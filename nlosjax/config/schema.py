@@ -18,6 +18,11 @@ follows the same override as the test suite.
 YAML 1.1 reads ``1e6`` (no decimal point) as a string; numeric fields and method options accept
 such strings as numbers.
 
+The jobs around the schema live beside it: the typed values (:mod:`nlosjax.typed`, shared with
+the methods' options), the error (:mod:`.errors`), the sweep grammar (:mod:`.sweeps`), paths
+(:mod:`.paths`) and a simulation's geometry (:mod:`.scenes`); method options are read from
+the methods' own options classes (:mod:`nlosjax.options`).
+
 The defaults are those of ``nlosjax demo`` (:class:`nlosjax.simulate.demo.DemoConfig`): its
 embedded scene (the paper's S, a sphere and a square), a 32 × 32 confocal scan of a 0.6 m wall,
 1 cm bins, SPAD noise, a 32³ grid over depths 0.2-0.6 m.
@@ -28,24 +33,20 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import hashlib
-import itertools
 import json
-import math
-import os
 import re
-import types
-import typing
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
 
 from .. import typed
-from ..typed import FieldError
 from ..typed import describe as _describe
 from ..typed import field as _doc
-from ..typed import numbers_in as _numbers_in
-from ..typed import numeric_string as _numeric_string
+from .errors import ConfigError
+from .paths import resolve_path
+from .scenes import build_scene, check_geometry, simulation_grid_box, simulation_time
+from .sweeps import check_sweep_key, combinations, parse_sweep, parse_sweep_values, set_path
 
 __all__ = [
     "ConfigError",
@@ -87,23 +88,8 @@ _DEMO_NOISE = _DEMO.noise
 
 
 # ---------------------------------------------------------------------------------------------
-# errors and the typed values (nlosjax.typed), raising ConfigError
+# the typed values (nlosjax.typed), raising ConfigError
 # ---------------------------------------------------------------------------------------------
-class ConfigError(FieldError):
-    """A config that does not validate.
-
-    Attributes
-    ----------
-    key : str
-        Dotted key path (``data.simulate.noise.photons``, ``methods[0].options``); empty for the
-        whole document.
-    message : str
-        What was expected and what was found.
-    source : str or None
-        The config file.
-    """
-
-
 def _convert(value, tp, key: str):
     """Check and convert a YAML value against a type hint; raise ConfigError naming ``key``."""
     return typed.convert(value, tp, key, ConfigError)
@@ -121,88 +107,6 @@ def _positive(key, v, strict=True):
     if (v <= 0) if strict else (v < 0):
         raise ConfigError(key, f"expected a {'positive' if strict else 'non-negative'} number, "
                                f"got {v!r}")
-
-
-# ---------------------------------------------------------------------------------------------
-# sweeps
-# ---------------------------------------------------------------------------------------------
-_RANGE_KEYS = ("start", "stop", "num", "step", "scale")
-
-
-def parse_sweep_values(value, key: str) -> tuple:
-    """The values of one swept parameter: a list, or a range mapping.
-
-    Ranges: ``{start, stop, num}`` (``num`` values from ``start`` to ``stop`` inclusive,
-    ``scale: linear`` or ``log``) or ``{start, stop, step}`` (``start, start + step, ...`` up
-    to and including ``stop`` when it falls on the grid). Integer ends give integers when
-    every value is integral.
-    """
-    if isinstance(value, (list, tuple)):
-        if not value:
-            raise ConfigError(key, "expected at least one value, got an empty list")
-        return tuple(_numbers_in(list(value)))
-    if not isinstance(value, dict):
-        raise ConfigError(key, "expected a list of values or a range {start, stop, num} / "
-                               f"{{start, stop, step}}, got {_describe(value)}")
-    unknown = sorted(set(value) - set(_RANGE_KEYS))
-    if unknown:
-        raise ConfigError(f"{key}.{unknown[0]}", f"unknown key; a range takes "
-                                                 f"{', '.join(_RANGE_KEYS)}")
-    for k in ("start", "stop"):
-        if k not in value:
-            raise ConfigError(f"{key}.{k}", "missing; a range needs start and stop")
-    start = _convert(value["start"], float, f"{key}.start")
-    stop = _convert(value["stop"], float, f"{key}.stop")
-    ints = all(isinstance(_numeric_string(value[k]), int) and not isinstance(value[k], bool)
-               for k in ("start", "stop") + (("step",) if "step" in value else ()))
-    scale = _convert(value.get("scale", "linear"), Literal["linear", "log"], f"{key}.scale")
-    if ("num" in value) == ("step" in value):
-        raise ConfigError(key, "expected exactly one of num (how many values) and step")
-    if "num" in value:
-        num = _convert(value["num"], int, f"{key}.num")
-        if num < 1:
-            raise ConfigError(f"{key}.num", f"expected an integer >= 1, got {num}")
-        if scale == "log":
-            if not (start > 0 and stop > 0):
-                raise ConfigError(key, f"a log range needs start > 0 and stop > 0, got "
-                                       f"{start}, {stop}")
-            vals = [math.exp(math.log(start) + i * (math.log(stop) - math.log(start))
-                             / max(num - 1, 1)) for i in range(num)]
-        else:
-            vals = [start + i * (stop - start) / max(num - 1, 1) for i in range(num)]
-        if num == 1:
-            vals = [start]
-    else:
-        if scale != "linear":
-            raise ConfigError(f"{key}.scale", "a range with step is linear; use num with "
-                                              "scale: log")
-        step = _convert(value["step"], float, f"{key}.step")
-        if step == 0 or (stop - start) * step < 0:
-            raise ConfigError(f"{key}.step", f"expected a step that goes from {start} towards "
-                                             f"{stop}, got {step}")
-        n = int(math.floor((stop - start) / step + 1e-9)) + 1
-        if n > 10_000:
-            raise ConfigError(key, f"the range has {n} values; expected at most 10000")
-        vals = [start + i * step for i in range(n)]
-    # rounding noise of the arithmetic above (1e-15) is removed
-    vals = [float(f"{v:.12g}") for v in vals]
-    if ints and all(v == int(v) for v in vals):
-        return tuple(int(v) for v in vals)
-    return tuple(vals)
-
-
-def _parse_sweep(value, key: str) -> dict:
-    if value is None:
-        return {}
-    if not isinstance(value, dict):
-        raise ConfigError(key, "expected a mapping of parameter -> values (a list or a range), "
-                               f"got {_describe(value)}")
-    out = {}
-    for k, v in value.items():
-        if not isinstance(k, str):
-            raise ConfigError(key, f"expected parameter names as keys, got {k!r}")
-        out[k] = parse_sweep_values(v, f"{key}.{k}")
-    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -465,7 +369,7 @@ class MethodSpec:
                                    default_factory=dict)
     sweep: dict[str, tuple] = _doc("option -> values (a list, or {start, stop, num, scale} / "
                                    "{start, stop, step}); one run per value",
-                                   default_factory=dict, parse=_parse_sweep)
+                                   default_factory=dict, parse=parse_sweep)
     label: str | None = _doc("name in tables and plots (the method name by default)",
                              default=None)
 
@@ -563,7 +467,7 @@ class RunConfig:
     sweep: dict[str, tuple] = _doc(
         "any parameter outside methods by its dotted key -> values, e.g. "
         "data.simulate.noise.photons: [1e5, 1e6]; every method runs at every point",
-        default_factory=dict, parse=_parse_sweep)
+        default_factory=dict, parse=parse_sweep)
     sweep_mode: Literal["product", "zip"] = _doc(
         "product: every combination of the swept values; zip: the i-th value of each "
         "(same lengths); for the top-level sweep and each method's sweep", default="product")
@@ -575,7 +479,7 @@ class RunConfig:
             raise ConfigError("name", f"expected letters, digits, '.', '_' or '-' (a folder "
                                       f"name), got {self.name!r}")
         for k in self.sweep:
-            _check_sweep_key(k)
+            check_sweep_key(k, RunConfig)
         if self.sweep_mode == "zip":
             _check_zip(self.sweep, "sweep")
         for i, m in enumerate(self.methods):
@@ -591,137 +495,6 @@ def _check_zip(sweep: dict, key: str):
     lengths = {k: len(v) for k, v in sweep.items()}
     if len(set(lengths.values())) > 1:
         raise ConfigError(key, f"sweep_mode zip needs lists of one length, got {lengths}")
-
-
-# ---------------------------------------------------------------------------------------------
-# dotted keys of the top-level sweep
-# ---------------------------------------------------------------------------------------------
-_SEGMENT = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)|\[(\d+)\]")
-
-
-def _split_key(key: str) -> list:
-    parts: list = []
-    for chunk in key.split("."):
-        if not chunk:
-            raise ConfigError(f"sweep.{key}", "expected a dotted key such as "
-                                              "data.simulate.noise.photons")
-        pos = 0
-        for m in _SEGMENT.finditer(chunk):
-            if m.start() != pos:
-                break
-            parts.append(m.group(1) if m.group(1) else int(m.group(2)))
-            pos = m.end()
-        if pos != len(chunk):
-            if chunk.isdigit():
-                parts.append(int(chunk))
-                continue
-            raise ConfigError(f"sweep.{key}", f"cannot read the key segment {chunk!r}")
-    return parts
-
-
-def _check_sweep_key(key: str):
-    parts = _split_key(key)
-    if parts[0] in ("methods", "sweep", "sweep_mode", "name"):
-        hint = (" (sweep method options in the method's own sweep: methods: [{method: ..., "
-                "sweep: {option: [...]}}])" if parts[0] == "methods" else "")
-        raise ConfigError(f"sweep.{key}", f"cannot sweep {parts[0]!r}{hint}")
-    tp: Any = RunConfig
-    walked = []
-    for p in parts:
-        origin = typing.get_origin(tp)
-        if origin in (typing.Union, types.UnionType):
-            non_none = [a for a in typing.get_args(tp) if a is not type(None)]
-            tp = non_none[0] if len(non_none) == 1 else Any
-            origin = typing.get_origin(tp)
-        if tp is Any or origin is dict:
-            return  # free-form below here (reader options, scene parts)
-        if isinstance(p, int):
-            if origin is tuple:
-                tp = typing.get_args(tp)[0]
-                walked.append(f"[{p}]")
-                continue
-            raise ConfigError(f"sweep.{key}", f"{'.'.join(map(str, walked)) or 'the config'} "
-                                              "is not a list")
-        if not dataclasses.is_dataclass(tp):
-            raise ConfigError(f"sweep.{key}", f"{'.'.join(map(str, walked))} is a value, not a "
-                                              "section")
-        names = {f.name: f for f in dataclasses.fields(tp)}
-        if p not in names:
-            close = difflib.get_close_matches(p, list(names), n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            where = ".".join(map(str, walked)) or "the config"
-            raise ConfigError(f"sweep.{key}", f"no key {p!r} in {where}{hint}; it has "
-                                              f"{', '.join(names)}")
-        f = names[p]
-        tp = Any if "parse" in f.metadata else typing.get_type_hints(
-            tp if isinstance(tp, type) else type(tp))[p]
-        walked.append(p)
-
-
-def _set_path(raw: dict, key: str, value):
-    parts = _split_key(key)
-    node = raw
-    for i, p in enumerate(parts[:-1]):
-        nxt = parts[i + 1]
-        here = ".".join(map(str, parts[: i + 1]))
-        if isinstance(p, int):
-            if not isinstance(node, list) or p >= len(node):
-                raise ConfigError(f"sweep.{key}", f"{here}: no item {p} in the list")
-            if node[p] is None or not isinstance(node[p], (dict, list)):
-                node[p] = {} if not isinstance(nxt, int) else []
-            node = node[p]
-            continue
-        if not isinstance(node, dict):
-            raise ConfigError(f"sweep.{key}", f"{here} is not a mapping")
-        child = node.get(p)
-        if child is None:
-            if p in node:  # an explicit null (e.g. noise: null): nothing to set a value in
-                raise ConfigError(f"sweep.{key}", f"{here} is null in the config; give it a "
-                                                  "value to sweep one of its keys")
-            child = [] if isinstance(nxt, int) else {}
-            node[p] = child
-        elif isinstance(child, str) and isinstance(nxt, int):
-            raise ConfigError(f"sweep.{key}", f"{here} is {child!r}, not a list")
-        node = child
-    last = parts[-1]
-    if isinstance(last, int):
-        if not isinstance(node, list) or last >= len(node):
-            raise ConfigError(f"sweep.{key}", f"no item {last} in the list")
-        node[last] = value
-    else:
-        if not isinstance(node, dict):
-            raise ConfigError(f"sweep.{key}", "the parent is not a mapping")
-        node[last] = value
-
-
-# ---------------------------------------------------------------------------------------------
-# paths
-# ---------------------------------------------------------------------------------------------
-_VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
-
-
-def resolve_path(path: str, base_dir, key: str = "path") -> Path:
-    """Expand ``~`` and ``${VAR}`` / ``${VAR:-default}``; resolve relative to ``base_dir``.
-
-    Raises
-    ------
-    ConfigError
-        When a ``${VAR}`` without a default is not set.
-    """
-
-    def sub(m):
-        val = os.environ.get(m.group(1))
-        if val:
-            return val
-        if m.group(2) is not None:
-            return m.group(2)
-        raise ConfigError(key, f"the environment variable {m.group(1)} is not set (write "
-                               f"${{{m.group(1)}:-default}} to give a default)")
-
-    p = Path(os.path.expanduser(_VAR.sub(sub, str(path))))
-    if not p.is_absolute():
-        p = Path(base_dir) / p
-    return Path(os.path.normpath(p))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -907,15 +680,6 @@ def _slug(params: dict) -> str:
     return s[:60]
 
 
-def _combinations(sweep: dict, mode: str):
-    if not sweep:
-        return [{}]
-    keys = list(sweep)
-    if mode == "zip":
-        return [dict(zip(keys, vals, strict=True)) for vals in zip(*sweep.values(), strict=True)]
-    return [dict(zip(keys, vals, strict=True)) for vals in itertools.product(*sweep.values())]
-
-
 def expand(loaded: LoadedConfig) -> list[Run]:
     """The runs of a config: every top-level sweep point × every method × its sweep points.
 
@@ -933,13 +697,13 @@ def expand(loaded: LoadedConfig) -> list[Run]:
     src = None if loaded.source is None else str(loaded.source)
     runs: list[Run] = []
     seen: set[str] = set()
-    for point in _combinations(cfg.sweep, cfg.sweep_mode):
+    for point in combinations(cfg.sweep, cfg.sweep_mode):
         if point:
             raw = copy.deepcopy(loaded.raw)
             raw.pop("sweep", None)
             for k, v in point.items():
                 try:
-                    _set_path(raw, k, v)
+                    set_path(raw, k, v)
                 except ConfigError as exc:
                     raise exc.at(src) from None
             label = ", ".join(f"{k}={v!r}" for k, v in point.items())
@@ -952,7 +716,7 @@ def expand(loaded: LoadedConfig) -> list[Run]:
         else:
             c = cfg
         try:
-            time_axis = _check_geometry(c, loaded.base_dir)
+            time_axis = check_geometry(c, loaded.base_dir)
         except ConfigError as exc:
             where = (" (at the sweep point " + ", ".join(f"{k}={v!r}" for k, v in point.items())
                      + ")") if point else ""
@@ -962,7 +726,7 @@ def expand(loaded: LoadedConfig) -> list[Run]:
                           "time": time_axis})[:16]
         grid_key = _hash({"d": data_key, "grid": to_plain(c.grid)})[:16]
         for m in c.methods:
-            for mp in _combinations(m.sweep, cfg.sweep_mode):
+            for mp in combinations(m.sweep, cfg.sweep_mode):
                 spec = MethodSpec(m.method, {**m.options, **mp}, {}, m.label)
                 params = {**point, **mp}
                 run = Run(c, spec, params, loaded.name, "", loaded.base_dir, loaded.source,
@@ -977,111 +741,3 @@ def expand(loaded: LoadedConfig) -> list[Run]:
                 seen.add(run_id)
                 runs.append(dataclasses.replace(run, run_id=run_id))
     return runs
-
-
-# ---------------------------------------------------------------------------------------------
-# geometry (needs the scene)
-# ---------------------------------------------------------------------------------------------
-def build_scene(sim: Simulation, base_dir):
-    """The :class:`nlosjax.simulate.Scene` of a simulation (meshes loaded and placed)."""
-    from ..simulate import scenes
-    from ..simulate.demo import demo_scene
-
-    if sim.scene == "demo":
-        return demo_scene()
-    parts = []
-    for i, p in enumerate(sim.scene):
-        rot = None if p.rotation is None else list(p.rotation)
-        try:
-            if p.kind == "letter_s":
-                mesh = scenes.letter_s(p.center, p.size, rotation=rot)
-            elif p.kind == "text":
-                mesh = scenes.text_mesh(p.text, p.center, p.size, rotation=rot)
-            elif p.kind == "plane":
-                mesh = scenes.plane(p.center, p.size, rotation=rot)
-            elif p.kind == "sphere":
-                mesh = scenes.sphere(p.center, p.size / 2)
-            else:
-                path = resolve_path(p.path, base_dir, f"data.simulate.scene[{i}].path")
-                mesh = scenes.place_mesh(scenes.load_mesh(path), p.center, p.size, rot)
-        except ConfigError:
-            raise
-        except (ValueError, FileNotFoundError) as exc:
-            raise ConfigError(f"data.simulate.scene[{i}]", str(exc)) from None
-        parts.append((mesh, p.albedo))
-    name = " + ".join(p.kind if p.kind != "text" else f"text {p.text!r}" for p in sim.scene)
-    return scenes.Scene.from_parts(*parts, name=name)
-
-
-def simulation_grid_box(sim: Simulation, grid: Grid):
-    """``(lo, hi)`` of a simulation's grid: the given box, or the demo's (wall × 0.2-0.6 m)."""
-    if grid.lo is not None:
-        return tuple(grid.lo), tuple(grid.hi)
-    h = sim.wall_width / 2
-    z0, z1 = _DEMO.z_range
-    return (-h, -h, float(z0)), (h, h, float(z1))
-
-
-def simulation_time(sim: Simulation, grid: Grid, scene_bounds) -> tuple[float, float, int]:
-    """``(t0, bin_width, n_bins)``: ``n_bins`` given, or enough for the farthest corner of the
-    grid box (for kind default/box) and of the scene from every corner of the scan."""
-    if sim.n_bins is not None:
-        return sim.t0, sim.bin_width, sim.n_bins
-    import numpy as np
-
-    h = sim.wall_width / 2
-    corners_wall = np.array([[sx * h, sy * h, 0.0] for sx in (-1, 1) for sy in (-1, 1)])
-    boxes = [np.asarray(scene_bounds, float)]
-    if grid.kind in ("default", "box"):
-        lo, hi = simulation_grid_box(sim, grid)
-        boxes.append(np.array([lo, hi], float))
-    far = 0.0
-    for b in boxes:
-        pts = np.array([[b[i, 0], b[j, 1], b[k, 2]] for i in (0, 1) for j in (0, 1)
-                        for k in (0, 1)])
-        d = np.linalg.norm(pts[:, None, :] - corners_wall[None, :, :], axis=-1)
-        far = max(far, float(2 * d.max()))
-    n = int(math.ceil((far - sim.t0) / sim.bin_width)) + 4
-    return sim.t0, sim.bin_width, max(n, 1)
-
-
-def _check_geometry(cfg: RunConfig, base_dir):
-    """Impossible geometry that needs the scene: behind the wall, outside the grid, unreachable.
-
-    Returns the simulation's ``(t0, bin_width, n_bins)`` (None for a capture).
-    """
-    import numpy as np
-
-    sim = cfg.data.simulate
-    if sim is None:
-        return None
-    scene = build_scene(sim, base_dir)
-    b = scene.bounds
-    if b[0, 2] <= 0:
-        raise ConfigError("data.simulate.scene", f"the scene reaches z = {b[0, 2]:.3g} m, at or "
-                                                 "behind the relay wall (z = 0)")
-    t0, w, n = simulation_time(sim, cfg.grid, b)
-    t_end = t0 + n * w
-    h = sim.wall_width / 2
-    if cfg.grid.kind in ("default", "box"):
-        lo, hi = (np.asarray(v, float) for v in simulation_grid_box(sim, cfg.grid))
-        if np.any(b[1] < lo) or np.any(b[0] > hi):
-            raise ConfigError("grid", f"the scene's bounding box {np.round(b, 3).tolist()} lies "
-                                      f"outside the grid box lo = {lo.tolist()}, hi = "
-                                      f"{hi.tolist()} (m)")
-        # shortest and longest round trip between the scanned square and the grid box
-        gap = [max(0.0, lo[a] - h, -h - hi[a]) for a in (0, 1)]
-        reach = [max(hi[a] + h, h - lo[a]) for a in (0, 1)]
-        d_min = math.sqrt(gap[0] ** 2 + gap[1] ** 2 + lo[2] ** 2)
-        d_max = math.sqrt(reach[0] ** 2 + reach[1] ** 2 + hi[2] ** 2)
-        if 2 * d_min >= t_end or 2 * d_max <= t0:
-            raise ConfigError("data.simulate", f"the time window [{t0:.3g}, {t_end:.3g}] m of "
-                                               f"path reaches no voxel of the grid (round trips "
-                                               f"{2 * d_min:.3g}-{2 * d_max:.3g} m); change t0, "
-                                               "n_bins or bin_width, or move the grid")
-    if 2 * float(b[0, 2]) >= t_end:
-        raise ConfigError("data.simulate.n_bins", f"the time window ends at {t_end:.3g} m of "
-                                                  f"path, before the nearest point of the scene "
-                                                  f"(z = {b[0, 2]:.3g} m, {2 * b[0, 2]:.3g} m "
-                                                  "there and back)")
-    return (t0, w, n)

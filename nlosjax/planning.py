@@ -15,9 +15,10 @@ arrays — data, ``time.t0`` and the scan points — with the plan's structure f
 under ``jax.jit``, ``jax.grad`` and ``jax.vmap``, and another capture of the same shapes runs
 the same compiled program (:meth:`Plan.apply`).
 
-The planned methods are ``bp``, ``fbp``, ``gram-wiener``, ``gram-cg`` (differentiated through
-its solution, not its iterations), ``gram-fista`` and ``gram-admm`` (jit and vmap; their
-derivative raises: ``info["differentiable"]`` is False), ``lct``, ``fk`` and ``phasor``;
+The planned methods are ``bp``, ``fbp``, ``gram-wiener``, ``gram-cg``, ``gram-fista`` and
+``gram-admm`` (the iterative ones differentiated through their solution, not their iterations:
+lineax for gram-cg, the root of the proximal-gradient map's preconditioned residual for the
+priors, :func:`nlosjax.solvers.implicit_solve`), ``lct``, ``fk`` and ``phasor``;
 ``method=None`` picks ``gram-wiener`` (least squares at about the cost of one backprojection,
 paper §4). The other registered methods (the full-operator solves) are planned too but applied
 eagerly (``Plan.pure`` is False). :func:`reconstruct` is a plan and its apply.
@@ -193,21 +194,15 @@ def _apply_gram_cg(cfg, arrays, data, t0, scan_arrays):
     return x, {**aux, **info}
 
 
-_no_derivative = _refusing_derivative(
-    "gram-fista / gram-admm: the plan of an iterative prior solve has no derivative yet "
-    "(its iterations are a while loop and its solution a non-smooth fixed point); jit and "
-    "vmap it, or differentiate gram-wiener / gram-cg (implicit, through the solution)")
-
-
 def _apply_gram_prior(cfg, arrays, data, t0, scan_arrays):
     from .regularized import solve_prior_problem
 
     kind, bcfg, prior, solver, rule, factor, boundary, taper, warm = cfg
-    G, b = _gram_rhs(kind, bcfg, arrays, _no_derivative(data), t0, scan_arrays)
+    G, b = _gram_rhs(kind, bcfg, arrays, data, t0, scan_arrays)
     lam = _lambda(rule, G, b, arrays) * factor
     x, sol = solve_prior_problem(G, b, lam, prior, solver, boundary=boundary, taper=taper,
                                  warm_start=warm)
-    return x, {"lambda": lam, "solution": eqx.tree_at(lambda s_: s_.value, sol, None)}
+    return x, {"lambda": lam, "solution": sol}
 
 
 def _apply_lct(cfg, arrays, data, t0, scan_arrays):
@@ -644,9 +639,10 @@ def _plan_gram_prior(method, kind, bcfg, meas, grid, opts, arrays, info, lambda_
     info["weights"] = weights_of(opts)
     info["solver"] = (f"{type(solver).__name__} on the Wiener problem with priors, from "
                       f"{'the Wiener solution' if opts['warm_start'] else 'zero'}, rtol "
-                      f"{solver.rtol}, at most {solver.max_steps} steps; jit and vmap, no "
-                      f"derivative")
-    info["differentiable"] = False
+                      f"{solver.rtol}, at most {solver.max_steps} steps; gradients through "
+                      f"the solution (implicit: the root of the proximal-gradient map's "
+                      f"preconditioned residual)")
+    info["differentiable"] = True
     factor = lambda_factor(opts)
     if factor != 1.0:
         info["lambda_rule"] = f"{factor:g} × " + info["lambda_rule"]

@@ -36,7 +36,7 @@ from .operators import SINGLE_DEVICE, Operators
 from .options import MethodOptions
 from .priors import make_prior
 from .reconstruction import register_method
-from .solvers import ADMM, FISTA, MLEM, LeastSquares, power_iteration, solve
+from .solvers import ADMM, FISTA, MLEM, LeastSquares, implicit_solve, power_iteration, solve
 from .typed import ExtendedFloat
 from .wiener_priors import WienerPriorProblem
 
@@ -180,10 +180,17 @@ def solve_prior_problem(G: GramOperator, b, lam, prior, solver, *, boundary="edg
     priors (:class:`~nlosjax.wiener_priors.WienerPriorProblem`), from its Wiener solution
     (``warm_start="wiener"``) or from zero (``None``). Pure: the eager run and the plan's
     apply both call it."""
-    problem = WienerPriorProblem.from_gram(G, b, lam, prior, boundary=boundary, taper=taper)
+    def make(theta):  # every traced value an argument: the implicit derivative closes over none
+        gram, rhs, lam_ = theta
+        return WienerPriorProblem.from_gram(gram, rhs, lam_, prior, boundary=boundary,
+                                            taper=taper)
+
+    theta = (G, b, jnp.asarray(lam, G.kernel_hat.real.dtype))
+    problem = make(theta)
     x0 = problem.wiener() if warm_start == "wiener" else None
-    sol = solve(solver, problem, x0)
-    return problem.albedo(sol.value), sol
+    # differentiable through the solution (implicit, not through the iterations)
+    u, sol = implicit_solve(solver, make, theta, x0, return_solution=True)
+    return problem.albedo(u), sol
 
 
 _solve_prior_problem = jax.jit(solve_prior_problem,

@@ -20,6 +20,7 @@ objective history. No jaxopt type appears in this API.
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 import equinox as eqx
@@ -475,26 +476,45 @@ def solve(solver, problem: LeastSquares, x0=None, *, unroll: bool = False) -> So
                     residual=carry["res"])
 
 
-def implicit_solve(solver, make_problem, theta, x0=None):
+def implicit_solve(solver, make_problem, theta, x0=None, *, return_solution=False):
     """Solve ``make_problem(theta)`` and differentiate the solution w.r.t. ``theta`` implicitly.
 
     The solution is characterised as the fixed point of the proximal-gradient map
-    ``T(x, θ) = prox_{tΓθ}(x − t∇f_θ(x))``; jaxopt's ``custom_fixed_point`` supplies the
-    implicit-function-theorem derivative (a linear solve), so gradients do not depend on how
-    many iterations the forward solve took. Returns the :class:`Solution` value only.
+    ``T(x, θ) = prox_{tΓθ}(x − t∇f_θ(x))``; jaxopt supplies the implicit-function-theorem
+    derivative (a linear solve), so gradients do not depend on how many iterations the
+    forward solve took. A problem with a ``fixed_point_residual`` (the preconditioned
+    optimality condition of :class:`~nlosjax.wiener_priors.WienerPriorProblem`) is
+    differentiated through that residual's root, its linear solve by GMRES; the others
+    through ``T``'s fixed point (normal-equations CG).
+
+    Returns the solution's value, and with ``return_solution`` also the :class:`Solution`
+    (its ``value`` left out: iterations, convergence, objective; not differentiated).
     """
     jaxopt = _jaxopt()
-
-    def T(x, theta):
-        p = make_problem(theta)
-        step = 1.0 / (1.02 * power_iteration(p.op, x.shape, x.dtype))
-        return p.prox(x - step * p.gradient(x), step)
-
-    @jaxopt.implicit_diff.custom_fixed_point(T)
-    def run(x_init, theta):
-        return solve(solver, make_problem(theta), x_init).value
-
     prob = make_problem(theta)
-    x_init = jnp.zeros(prob.x_shape, prob.b.dtype) if x0 is None else x0
-    return run(x_init, theta)
+    x_init = jnp.zeros(prob.x_shape, prob.b.dtype if hasattr(prob, "b") else prob.dtype) \
+        if x0 is None else x0
 
+    if hasattr(prob, "fixed_point_residual"):
+        def residual(x, theta):
+            return make_problem(theta).fixed_point_residual(x)
+
+        tol = float(jnp.finfo(x_init.dtype).eps) ** 0.5
+        lin = functools.partial(jaxopt.linear_solve.solve_gmres, tol=tol, restart=30,
+                                maxiter=20)
+        decorate = jaxopt.implicit_diff.custom_root(residual, has_aux=True, solve=lin)
+    else:
+        def T(x, theta):
+            p = make_problem(theta)
+            step = 1.0 / (1.02 * power_iteration(p.op, x.shape, x.dtype))
+            return p.prox(x - step * p.gradient(x), step)
+
+        decorate = jaxopt.implicit_diff.custom_fixed_point(T, has_aux=True)
+
+    @decorate
+    def run(x_init, theta):
+        sol = solve(solver, make_problem(theta), x_init)
+        return sol.value, eqx.tree_at(lambda s_: s_.value, sol, None)
+
+    value, sol = run(jax.lax.stop_gradient(x_init), theta)
+    return (value, sol) if return_solution else value

@@ -134,6 +134,21 @@ class WienerPriorProblem(eqx.Module):
         """``‖∇²J_data‖ = (1 + λ)/λ`` (``max|K′| = 1``)."""
         return (1.0 + self.lam) / self.lam
 
+    def fixed_point_residual(self, u):
+        """``(tH)⁻¹ (u − prox_{tΓ}(u − t∇J_data(u)))`` with ``t = 1/L``: zero exactly at the
+        minimisers (the fixed points of the proximal-gradient map), the optimality condition
+        its implicit derivative differentiates (:func:`nlosjax.solvers.implicit_solve`).
+
+        ``H = |K′|²/λ + 1`` is the data term's Hessian, diagonal in the Fourier domain: the
+        residual's Jacobian is then the identity wherever the priors are inactive (instead of
+        ``tH``, whose condition number ``1/λ`` is 10⁴–10⁸ here), so the linear solve of the
+        derivative converges in a few steps.
+        """
+        t = 1.0 / self.lipschitz()
+        r = u - self.prox(u - t * self.gradient(u), t)
+        h = t * (jnp.abs(self.kernel_hat) ** 2 / self.lam + 1.0)
+        return jnp.fft.irfftn(jnp.fft.rfftn(r) / h, s=self.fft_shape)
+
     def volume(self, u):
         """``u`` on the volume (``u[:nx, :ny, :nz]``)."""
         n = self.vol_shape

@@ -152,6 +152,7 @@ def _loss_weights(shape):
 @pytest.mark.float64  # central differences of re-planned reconstructions
 @pytest.mark.parametrize("method,bp_kind", [("bp", "voxel"), ("fbp", "voxel"),
                                             ("gram-wiener", "voxel"), ("gram-cg", "voxel"),
+                                            ("gram-fista", "voxel"), ("gram-admm", "voxel"),
                                             ("fk", "auto")])
 def test_gradients_equal_finite_differences_of_a_replanned_reconstruct(method, bp_kind):
     # t0 = 2 mm, not 0: f-k puts the wall at sample round((t0 + w/2)/w), a tie at t0 = 0
@@ -166,6 +167,10 @@ def test_gradients_equal_finite_differences_of_a_replanned_reconstruct(method, b
         # gram-cg solved to 1e-12: its implicit gradient is that of the exact solution
         opts = {"snr": 1e3, "kernel": kern} if method == "gram-wiener" else \
             {"kernel": kern, "rtol": 1e-12, "max_steps": 2000}
+        if method in ("gram-fista", "gram-admm"):
+            # a fixed λ and active priors (non-negativity, L1), solved far past the default
+            # rtol: the implicit gradient is that of the exact solution
+            opts.update(snr=1e3, l1=1e-2, max_steps=4000)
     if method == "fk":
         opts["dtype"] = jnp.float64  # f-k computes in float32 unless asked
     else:
@@ -188,8 +193,9 @@ def test_gradients_equal_finite_differences_of_a_replanned_reconstruct(method, b
     v = jnp.asarray(RNG.normal(size=m.data.shape))
     eps = 1e-5 * float(jnp.abs(m.data).max())
     fd = (replanned(m.with_data(m.data + eps * v)) - replanned(m.with_data(m.data - eps * v)))
+    prior = method in ("gram-fista", "gram-admm")  # piecewise smooth: its active set is fixed
     np.testing.assert_allclose(float(jnp.vdot(g_d, v)), fd / (2 * eps),
-                               rtol=2e-3 if method == "fk" else 1e-6)
+                               rtol=2e-3 if method == "fk" else 1e-5 if prior else 1e-6)
     # t0: a shift far under one bin keeps the planned structure
     h = 1e-6
 
@@ -284,11 +290,11 @@ def test_nj_plan_stays_the_function_after_its_module_is_imported():
     assert callable(nj.plan) and nj.plan is plan
 
 
-def test_iterative_priors_plan_jit_and_refuse_a_derivative(capture):
+def test_iterative_priors_plan_jit_and_differentiate(capture):
     m = capture
     opts = dict(max_steps=40, l1=1e-3, fast_bp=False, **ANALYTIC)  # the eager run's path
     p = plan(m, GRID, "gram-fista", **opts)
-    assert p.pure and p.info["differentiable"] is False and "FISTA" in p.info["solver"]
+    assert p.pure and p.info["differentiable"] is True and "FISTA" in p.info["solver"]
     r = nj.reconstruct(m, GRID, "gram-fista", **opts)
     assert r.info["iterations"] >= 1 and isinstance(r.info["converged"], bool)
     assert len(r.info["objective"]) == r.info["iterations"] and "objective" not in p.info
@@ -301,8 +307,9 @@ def test_iterative_priors_plan_jit_and_refuse_a_derivative(capture):
     assert eager.info["iterations"] == r.info["iterations"]
     np.testing.assert_allclose(r.albedo, eager.albedo, rtol=1e-3,
                                atol=1e-4 * float(jnp.abs(eager.albedo).max()))
-    with pytest.raises(ValueError, match="no derivative"):
-        jax.grad(lambda d: jnp.sum(p.apply(d, m.time.t0, m.scan)))(m.data)
+    # through the solution (implicit), in float32 too: finite and non-zero
+    g = jax.grad(lambda d: jnp.sum(p.apply(d, m.time.t0, m.scan)))(m.data)
+    assert bool(jnp.all(jnp.isfinite(g))) and float(jnp.abs(g).max()) > 0
 
 
 def test_reconstruct_is_the_plan_applied_and_reuses_its_plan(capture):

@@ -24,17 +24,27 @@ def _pair_half_separation(scan: Scan) -> np.ndarray:
 
 
 def default_grid(scan: Scan, time: TimeAxis, *, voxel_size: float | None = None,
-                 max_shape=(128, 128, 128)) -> VolumeGrid:
+                 max_shape=(128, 128, 128), columns: str = "footprint") -> VolumeGrid:
     """The part of the hidden space that the measured time window can reach.
 
-    Laterally the grid spans the scan's footprint (the bounding box of its wall points). In depth
-    it spans ``[z_min, z_max]`` where ``z_max`` is the deepest point any pair can see before the
-    window ends (``√((t_end/2)² − a²)`` for a pair of half-separation ``a``) and ``z_min`` the
-    shallowest depth at which the first bin can be reached below a pair (never closer to the
-    wall than half a bin). The voxel size is set by the bin width (``w/2``, one bin of
-    round-trip path) unless given, and coarsened per axis so that no axis exceeds
-    ``max_shape``.
+    Laterally (``columns="footprint"``, the default) the grid spans the scan's footprint (the
+    bounding box of its wall points) in voxels of the depth voxel's size. With
+    ``columns="lattice"`` on a confocal lattice (the points inferred as one to float32
+    tolerance, :func:`nlosjax.lattice.find_lattice`) it has one voxel column per scan column
+    instead: voxel centres at the scan points, the lattice's pitch (a lattice of more than
+    ``max_shape`` columns takes every k-th: voxels of k pitches, still on the columns), LCT's
+    native lateral grid. Not the default, because it is coarser than what the time bins
+    resolve: on the toy capture (26² scan, 4 cm pitch) gram-wiener and f-k show stripes on
+    the footprint's 105² grid that its 26² lattice grid loses
+    (``benchmarks/grid_columns.py``). In depth it spans ``[z_min, z_max]`` where ``z_max``
+    is the deepest point any pair can see before the window ends (``√((t_end/2)² − a²)`` for
+    a pair of half-separation ``a``) and ``z_min`` the shallowest depth at which the first bin
+    can be reached below a pair (never closer to the wall than half a bin), in voxels of
+    ``w/2`` (one bin of round-trip path: the depth the time bins resolve) unless
+    ``voxel_size`` is given, coarsened so that no axis exceeds ``max_shape``.
     """
+    if columns not in ("footprint", "lattice"):
+        raise ValueError(f"columns: expected 'footprint' or 'lattice', got {columns!r}")
     pts = np.asarray(scan.all_points(), dtype=np.float64)
     w, t0, t_end = (float(time.bin_width), float(time.t0), float(time.t_end))
     a = _pair_half_separation(scan)
@@ -58,8 +68,32 @@ def default_grid(scan: Scan, time: TimeAxis, *, voxel_size: float | None = None,
         if hi[ax] - lo[ax] < h:
             c = 0.5 * (lo[ax] + hi[ax])
             lo[ax], hi[ax] = c - h / 2, c + h / 2
-    shape = tuple(int(min(max(1, np.ceil((hi[i] - lo[i]) / h)), max_shape[i])) for i in range(3))
-    return VolumeGrid(lo, hi, shape)
+    shape = [int(min(max(1, np.ceil((hi[i] - lo[i]) / h)), max_shape[i])) for i in range(3)]
+    lat = _lattice_columns(scan) if columns == "lattice" and voxel_size is None else None
+    if columns == "lattice" and lat is None:
+        raise ValueError("columns='lattice': the scan points are not an evenly spaced confocal "
+                         "lattice (nlosjax.lattice.find_lattice); use columns='footprint'")
+    if lat is not None:
+        for ax, nodes in ((0, lat.xs), (1, lat.ys)):
+            step = -(-len(nodes) // int(max_shape[ax]))  # every step-th column
+            cols = nodes[::step]
+            pitch = (nodes[-1] - nodes[0]) / (len(nodes) - 1) * step
+            lo[ax], hi[ax] = cols[0] - pitch / 2, cols[-1] + pitch / 2
+            shape[ax] = len(cols)
+    return VolumeGrid(lo, hi, tuple(shape))
+
+
+def _lattice_columns(scan: Scan):
+    """The confocal scan's lattice when it is an evenly spaced one of at least 2 × 2 points on
+    a plane, else ``None``."""
+    from .lattice import find_lattice
+
+    if scan.kind != "confocal":
+        return None
+    lat = find_lattice(scan.sensor_points)
+    if lat is None or not all(lat.uniform) or min(lat.shape) < 2:
+        return None
+    return lat
 
 
 def reachable_bins(scan: Scan, time: TimeAxis, grid: VolumeGrid) -> tuple[int, int]:

@@ -249,8 +249,9 @@ def derived_grid(measurement: Measurement, wall, max_shape) -> tuple[VolumeGrid,
     from the bins after the wall return's tail when one was excluded (nothing is left to see
     closer to the wall)."""
     time = measurement.time
-    why = ("the scan's footprint laterally, in depth what the time window reaches (voxels of "
-           f"half a bin, at most {tuple(max_shape)})")
+    why = ("the scan's footprint laterally (finer than a confocal lattice's columns: the time "
+           "bins resolve more), in depth what the time window reaches (voxels of half a bin, "
+           f"at most {tuple(max_shape)})")
     if wall is not None and wall.found:
         first = int(wall.start.min())
         if first < time.n_bins:

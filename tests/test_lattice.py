@@ -94,3 +94,30 @@ def test_grid_methods_take_bare_points_in_any_order():
     # and it is the backprojection of the shuffled capture
     exact = np.asarray(nj.backproject(shuf, grid, falloff=False, interp="linear"))
     assert np.linalg.norm(b - exact) < 0.05 * np.linalg.norm(exact)
+
+
+def test_default_grid_on_the_lattice_columns_when_asked():
+    from nlosjax.grids import default_grid
+
+    pts = np.asarray(nj.Scan.grid((0.1, -0.05), 0.6, (12, 9)), np.float32)
+    pts = pts[np.random.default_rng(3).permutation(len(pts))]
+    pts[:, 0] = -pts[:, 0]  # mirrored, shuffled, float32: still the lattice
+    scan = nj.Scan.confocal(pts)
+    time = nj.TimeAxis(0.0, 0.01, 200)
+    g = default_grid(scan, time, columns="lattice")
+    assert g.shape[:2] == (12, 9)
+    cx, cy = (np.asarray(a, np.float64) for a in g.axes()[:2])
+    np.testing.assert_allclose(cx, np.unique(np.round(pts[:, 0].astype(np.float64), 6)),
+                               atol=1e-6)
+    np.testing.assert_allclose(cy, np.unique(np.round(pts[:, 1].astype(np.float64), 6)),
+                               atol=1e-6)
+    # more columns than max_shape: every k-th column, voxels of k pitches on the columns
+    c = default_grid(scan, time, columns="lattice", max_shape=(6, 4, 128))
+    assert c.shape[:2] == (6, 3)
+    np.testing.assert_allclose(np.asarray(c.axes()[0]), cx[::2], atol=1e-6)
+    # the default is the footprint, finer than the columns (the time bins resolve more)
+    assert default_grid(scan, time).shape[0] > 12
+    jittered = pts.copy()
+    jittered[:, :2] += np.random.default_rng(4).uniform(-0.01, 0.01, (len(pts), 2))
+    with pytest.raises(ValueError, match="columns='lattice'"):
+        default_grid(nj.Scan.confocal(jittered), time, columns="lattice")

@@ -81,10 +81,20 @@ def _required(fn):  # one object, so the kernel cache's key names one backend
     return functools.partial(fn, required=True)
 
 
+#: kernel options the plan reads itself (the PSFs' backend, the calibration scan)
+PLAN_KERNEL_OPTIONS = ("fast_bp", "lattice_proxy")
+
+
 def kernel_backend(kernel_options) -> tuple[dict, object]:
-    """``(kernel options without fast_bp, the PSF windows it asks for)``."""
+    """``(kernel options without the plan's own, the PSF windows they ask for)``
+    (:data:`PLAN_KERNEL_OPTIONS`; ``lattice_proxy`` is read by :func:`nlosjax.plan`)."""
     kopts = dict(kernel_options or {})
-    return kopts, psf_windows_for(kopts.pop("fast_bp", "auto"))
+    windows = psf_windows_for(kopts.pop("fast_bp", "auto"))
+    lattice_proxy = kopts.pop("lattice_proxy", True)
+    if not isinstance(lattice_proxy, bool):
+        raise ValueError(f"kernel_options['lattice_proxy']: expected True or False, got "
+                         f"{lattice_proxy!r}")
+    return kopts, windows
 
 
 def run_operators(data, kernel_options=None) -> tuple[Operators, dict]:

@@ -17,7 +17,7 @@ import dataclasses
 
 import numpy as np
 
-__all__ = ["WallLattice", "infer_lattice", "find_lattice"]
+__all__ = ["WallLattice", "infer_lattice", "find_lattice", "nearest_lattice"]
 
 # two coordinates closer than this share a lattice line (relative to the points' extent); far
 # below any real pitch (a 4096-point line would have a pitch of 2.4e-4 of the extent) and far
@@ -144,3 +144,67 @@ def find_lattice(points) -> WallLattice | None:
         return infer_lattice(points)
     except ValueError:
         return None
+
+
+def _groups(v: np.ndarray, n_groups: int):
+    """``v`` split by rank into ``n_groups`` equal groups: ``(labels, centres)`` when the groups
+    do not interleave and their centres are evenly spaced (to a quarter pitch), else ``None``."""
+    idx = np.argsort(v, kind="stable")
+    s = v[idx].reshape(n_groups, -1)
+    if np.any(s[1:, 0] <= s[:-1, -1]):
+        return None
+    centres = s.mean(axis=1)
+    step = (centres[-1] - centres[0]) / (n_groups - 1)
+    fit = centres[0] + step * np.arange(n_groups)
+    if not step > 0 or np.max(np.abs(centres - fit)) > 0.25 * step:
+        return None
+    labels = np.empty(len(v), int)
+    labels[idx] = np.repeat(np.arange(n_groups), s.shape[1])
+    return labels, fit
+
+
+def nearest_lattice(points, max_deviation: float = 0.6) -> WallLattice | None:
+    """The evenly spaced lattice a planar set of points jitters around, or ``None``.
+
+    The points must be exactly one per node of an ``n_x × n_y`` lattice (ranked along x they
+    fall in ``n_x`` non-interleaving columns of ``n_y``, and along y in ``n_y`` rows — so each
+    is within half a pitch of its true node — the column/row centres evenly spaced to a
+    quarter pitch), on a plane, and within ``max_deviation`` pitches of the nodes fitted to
+    those centres along both axes. Of the factor pairs of the point count
+    that qualify, the one whose pitches are closest to equal wins. ``max_deviation`` (the
+    returned lattice's field) is the largest distance of a point from its node, in metres.
+    A lattice (:func:`find_lattice`) is its own nearest one.
+    """
+    exact = find_lattice(points)
+    if exact is not None:
+        return exact
+    p = np.asarray(points, np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) < 4 or not np.all(np.isfinite(p)):
+        return None
+    n = len(p)
+    best = None
+    for n_x in range(2, n // 2 + 1):
+        if n % n_x:
+            continue
+        n_y = n // n_x
+        gx, gy = _groups(p[:, 0], n_x), _groups(p[:, 1], n_y)
+        if gx is None or gy is None:
+            continue
+        (lx, xs), (ly, ys) = gx, gy
+        node = lx * n_y + ly
+        if np.any(np.bincount(node, minlength=n) != 1):
+            continue
+        px, py = xs[1] - xs[0], ys[1] - ys[0]
+        if np.max(np.abs(p[:, 0] - xs[lx])) > max_deviation * px or \
+                np.max(np.abs(p[:, 1] - ys[ly])) > max_deviation * py:
+            continue
+        z = p[:, 2]
+        if np.ptp(z) > _NODE_REL * min(px, py) + 64 * np.finfo(np.float32).eps * max(
+                1.0, float(np.max(np.abs(z)))):
+            return None
+        score = abs(np.log(px / py))
+        if best is None or score < best[0]:
+            dev = float(np.max(np.hypot(p[:, 0] - xs[lx], p[:, 1] - ys[ly])))
+            best = (score, WallLattice((n_x, n_y), xs, ys, float(np.mean(z)),
+                                       np.argsort(node, kind="stable"), (True, True), dev))
+    return None if best is None else best[1]

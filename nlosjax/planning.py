@@ -586,14 +586,52 @@ def _fixed_lambda(G, b, snr, arrays) -> float:
     return lam
 
 
+def _kernel_capture(meas, opts, info):
+    """The capture the sampled kernel is calibrated on: this one, or — for confocal points
+    jittered around a lattice (one per node, each within half a pitch of it,
+    :func:`nlosjax.lattice.nearest_lattice`) — that lattice, whose PSFs the fast confocal
+    backprojection computes. Measured (``benchmarks/bench_jittered.py``, 32² points jittered
+    by ±¼ and ±0.45 pitch, S and bunny at 10⁴ and 10⁶ photons, 2 cores): the lattice's
+    kernel differs from the exact one by 3–4 % (its own convolutional error is ~18 %);
+    gram-wiener's MIP IoU moved by −0.005…+0.014 and its depth RMSE by −1.5…+1.7 mm (as often
+    better as worse), for 5–11× less calibration there; 64² points into 64³ planned and
+    applied in 21 s on their first call instead of ~6.5 minutes.
+    ``kernel_options={"lattice_proxy": False}`` calibrates on the points themselves."""
+    from .lattice import nearest_lattice
+
+    kopts = opts.get("kernel_options") or {}
+    scan = meas.scan
+    if (not isinstance(opts["kernel"], str) or opts["kernel"] != "sampled"
+            or not kopts.get("lattice_proxy", True) or scan.kind != "confocal"
+            or find_lattice(scan.sensor_points) is not None):
+        return meas
+    lat = nearest_lattice(scan.sensor_points)
+    if lat is None:
+        return meas
+    X, Y = np.meshgrid(lat.xs, lat.ys, indexing="ij")
+    nodes = np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, lat.z_wall)])
+    proxy = Scan.confocal(nodes.astype(np.asarray(scan.sensor_points).dtype),
+                          grid_shape=lat.shape)
+    pitch = min(lat.pitch)
+    info["kernel_scan"] = {
+        "lattice": tuple(lat.shape), "pitch_m": [float(v) for v in lat.pitch],
+        "max_deviation_m": lat.max_deviation,
+        "max_deviation_pitches": lat.max_deviation / pitch,
+        "why": ("the points jitter around a lattice (each within half a pitch of its node): "
+                "its kernel (fast PSFs) stands in for theirs, measured 3–4 % apart for "
+                "jitter up to 0.45 pitch, reconstructions within 0.015 IoU; "
+                "kernel_options={'lattice_proxy': False} calibrates on the points")}
+    return Measurement(proxy, meas.time, meas.data)
+
+
 def _plan_kernel(meas, grid, opts, arrays, info):
     from .backends import kernel_backend
     from .deconv import gram_kernel
 
     t = _time.perf_counter()
     kopts, windows = kernel_backend(opts.get("kernel_options"))
-    k = gram_kernel(meas, grid, opts["kernel"], falloff=bool(opts["falloff"]),
-                    interp=opts["interp"], kernel_options=kopts,
+    k = gram_kernel(_kernel_capture(meas, opts, info), grid, opts["kernel"],
+                    falloff=bool(opts["falloff"]), interp=opts["interp"], kernel_options=kopts,
                     pair_chunk=opts.get("pair_chunk"), windows=windows)
     G = jax.block_until_ready(k.operator(grid, dtype=meas.data.dtype))
     info["time_kernel_s"] = _time.perf_counter() - t

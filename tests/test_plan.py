@@ -330,3 +330,28 @@ def test_reconstruct_is_the_plan_applied_and_reuses_its_plan(capture):
     moved = nj.Measurement(nj.Scan.confocal(_points() + np.array([0.01, 0.0, 0.0])), m.time,
                            m.data)
     assert not nj.reconstruct(moved, GRID, "gram-wiener", **ANALYTIC).info["plan_reused"]
+
+
+def test_jittered_points_calibrate_the_kernel_on_their_lattice():
+    from nlosjax.lattice import nearest_lattice
+
+    pts = _points(10, shuffle=True, jitter=0.25 * 0.06)  # a quarter of the 6 cm pitch
+    lat = nearest_lattice(pts.astype(np.float32))
+    assert lat.shape == (10, 10) and lat.max_deviation < 0.5 * 0.06 * np.sqrt(2)
+    np.testing.assert_allclose(np.diff(lat.xs), 0.06, rtol=0.05)
+    m = _capture(pts)
+    p = plan(m, GRID, "gram-wiener", **NO_CACHE)
+    assert p.info["kernel_scan"]["lattice"] == (10, 10)
+    assert p.info["backprojection"] == "voxel"  # the data stay at the points measured
+    exact = plan(m, GRID, "gram-wiener", kernel_options={"cache": False, "lattice_proxy": False})
+    assert "kernel_scan" not in exact.info
+    a, b = np.asarray(p(m)), np.asarray(exact(m))
+    assert np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.97
+    # points that are no jittered lattice: scattered, interleaved, off a plane
+    rng = np.random.default_rng(5)
+    assert nearest_lattice(np.column_stack([rng.uniform(size=(100, 2)), np.zeros(100)])) is None
+    far = _points(10, jitter=0.6 * 0.06)
+    assert nearest_lattice(far) is None
+    tilted = _points(10, jitter=0.01)
+    tilted[:, 2] = rng.uniform(0, 0.05, len(tilted))
+    assert nearest_lattice(tilted) is None

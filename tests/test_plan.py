@@ -152,7 +152,10 @@ def _loss_weights(shape):
 @pytest.mark.float64  # central differences of re-planned reconstructions
 @pytest.mark.parametrize("method,bp_kind", [("bp", "voxel"), ("fbp", "voxel"),
                                             ("gram-wiener", "voxel"), ("gram-cg", "voxel"),
-                                            ("gram-fista", "voxel"), ("gram-admm", "voxel"),
+                                            # FISTA: the same implicit derivative as ADMM
+                                            pytest.param("gram-fista", "voxel",
+                                                         marks=pytest.mark.slow),
+                                            ("gram-admm", "voxel"),
                                             ("fk", "auto")])
 def test_gradients_equal_finite_differences_of_a_replanned_reconstruct(method, bp_kind):
     # t0 = 2 mm, not 0: f-k puts the wall at sample round((t0 + w/2)/w), a tie at t0 = 0

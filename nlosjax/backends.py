@@ -55,10 +55,9 @@ def backproject(measurement: Measurement, grid: VolumeGrid, **options):
     -------
     (n_x, n_y, n_z) array
     """
-    if not isinstance(measurement, Measurement):
-        raise ValueError(
-            f"measurement: expected a nlosjax.Measurement, got {type(measurement).__name__}")
-    return operators_for(measurement.data).backproject(measurement, grid, **options)
+    # Operators.backproject checks the measurement (a non-Measurement has no sharded data)
+    return operators_for(getattr(measurement, "data", None)).backproject(measurement, grid,
+                                                                         **options)
 
 
 def psf_windows_for(fast_bp="auto"):

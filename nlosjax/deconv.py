@@ -326,15 +326,22 @@ def _gram_cg(meas, grid, opts: GramCGOptions, *, timer, operators=SINGLE_DEVICE)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class FullCGOptions(MethodOptions):
-    """Options of ``full-cg`` (P1 with the falloff on): ``interp``, the solve's ``rtol``,
-    ``max_steps`` and ``solver``, ``pair_chunk``."""
+class FullOptions(MethodOptions):
+    """Options the full-operator solves share (A with the falloff on, a forward model and a
+    backprojection per step): ``interp``, the solve's ``rtol`` and ``max_steps``,
+    ``pair_chunk``."""
 
     interp: Literal["nearest", "linear"] = "linear"
     rtol: float = 1e-4
     max_steps: int = 50
-    solver: Literal["lsmr", "cg"] = "lsmr"
     pair_chunk: int | None = None
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FullCGOptions(FullOptions):
+    """Options of ``full-cg`` (P1): :class:`FullOptions` and the ``solver``."""
+
+    solver: Literal["lsmr", "cg"] = "lsmr"
 
 
 @register_method("full-cg", FullCGOptions)

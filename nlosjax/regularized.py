@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from .deconv import (
+    FullOptions,
     GramOptions,
     _check_positive,
     check_wiener_options,
@@ -33,7 +34,6 @@ from .deconv import (
 from .geometry import Scan, TimeAxis, VolumeGrid
 from .gram import GramOperator
 from .operators import SINGLE_DEVICE, Operators
-from .options import MethodOptions
 from .priors import make_prior
 from .reconstruction import register_method
 from .solvers import ADMM, FISTA, MLEM, LeastSquares, implicit_solve, power_iteration, solve
@@ -335,20 +335,15 @@ _gram_admm.__doc__ += _PRIOR_DOC
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class FullFISTAOptions(MethodOptions):
-    """Options of ``full-fista`` (the priors on A, the falloff on): ``interp``, the priors
-    (``nonneg``, ``l1``, ``tv`` absolute, ``tv_isotropic``, ``tv_iterations``), FISTA's
-    ``rtol`` and ``max_steps``, ``pair_chunk``."""
+class FullFISTAOptions(FullOptions):
+    """Options of ``full-fista`` (the priors on A): :class:`~nlosjax.deconv.FullOptions` and
+    the priors (``nonneg``, ``l1``, ``tv`` absolute, ``tv_isotropic``, ``tv_iterations``)."""
 
-    interp: Literal["nearest", "linear"] = "linear"
     nonneg: bool = True
     l1: float = 0.0
     tv: float = 0.0
     tv_isotropic: bool = True
     tv_iterations: int = 30
-    rtol: float = 1e-4
-    max_steps: int = 50
-    pair_chunk: int | None = None
 
 
 @register_method("full-fista", FullFISTAOptions)
@@ -372,17 +367,13 @@ def _poisson_run(A, data, dark, prior, solver):
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class PoissonOptions(MethodOptions):
-    """Options of ``full-poisson``: ``interp``, ``dark`` (expected dark counts per bin: a
-    number, an ``(n_pairs, n_bins)`` array, or ``None``), ``l1`` (counts), MLEM's ``rtol`` and
-    ``max_steps``, ``pair_chunk``."""
+class PoissonOptions(FullOptions):
+    """Options of ``full-poisson``: :class:`~nlosjax.deconv.FullOptions` (MLEM's ``rtol`` and
+    ``max_steps``), ``dark`` (expected dark counts per bin: a number, an ``(n_pairs, n_bins)``
+    array, or ``None``) and ``l1`` (counts)."""
 
-    interp: Literal["nearest", "linear"] = "linear"
     dark: Any = None
     l1: float = 0.0
-    rtol: float = 1e-4
-    max_steps: int = 50
-    pair_chunk: int | None = None
 
 
 @register_method("full-poisson", PoissonOptions)

@@ -34,6 +34,7 @@ from .deconv import (
 from .geometry import Scan, TimeAxis, VolumeGrid
 from .gram import GramOperator
 from .operators import SINGLE_DEVICE, Operators
+from .options import MethodOptions
 from .priors import make_prior
 from .reconstruction import register_method
 from .solvers import ADMM, FISTA, MLEM, LeastSquares, implicit_solve, power_iteration, solve
@@ -264,18 +265,25 @@ _PRIOR_DOC = """
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class PriorOptions(GramOptions):
-    """Options gram-fista and gram-admm share: :class:`~nlosjax.deconv.GramOptions`, the
-    priors (``nonneg``; ``l1``, ``tv``: weights relative to the unit Tikhonov term at the
-    Wiener solution's peak; ``tv_isotropic``, ``tv_iterations``), the Tikhonov weight's rule
-    (``snr``, ``gcv_scale``), the start (``warm_start``), the boundary (``boundary``,
-    ``taper``) and the stopping rule (``rtol``, ``max_steps``)."""
+class PriorTerms(MethodOptions):
+    """The priors' options (:func:`nlosjax.priors.make_prior`): ``nonneg``, the weights
+    ``l1`` and ``tv``, ``tv_isotropic`` and FISTA's TV iterations ``tv_iterations``."""
 
     nonneg: bool = True
     l1: float = 0.0
     tv: float = 0.0
     tv_isotropic: bool = True
     tv_iterations: int = 30
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PriorOptions(GramOptions, PriorTerms):
+    """Options gram-fista and gram-admm share: :class:`~nlosjax.deconv.GramOptions`, the
+    priors (:class:`PriorTerms`; ``l1``, ``tv`` relative to the unit Tikhonov term at the
+    Wiener solution's peak), the Tikhonov weight's rule (``snr``, ``gcv_scale``), the start
+    (``warm_start``), the boundary (``boundary``, ``taper``) and the stopping rule (``rtol``,
+    ``max_steps``)."""
+
     warm_start: Literal["wiener"] | None = "wiener"
     snr: ExtendedFloat | Literal["gcv"] = "gcv"
     gcv_scale: float = GCV_SCALE
@@ -335,15 +343,9 @@ _gram_admm.__doc__ += _PRIOR_DOC
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class FullFISTAOptions(FullOptions):
+class FullFISTAOptions(FullOptions, PriorTerms):
     """Options of ``full-fista`` (the priors on A): :class:`~nlosjax.deconv.FullOptions` and
-    the priors (``nonneg``, ``l1``, ``tv`` absolute, ``tv_isotropic``, ``tv_iterations``)."""
-
-    nonneg: bool = True
-    l1: float = 0.0
-    tv: float = 0.0
-    tv_isotropic: bool = True
-    tv_iterations: int = 30
+    the priors (:class:`PriorTerms`; ``l1`` and ``tv`` for the normalised problem)."""
 
 
 @register_method("full-fista", FullFISTAOptions)

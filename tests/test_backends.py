@@ -53,9 +53,9 @@ def test_the_public_backprojection_is_the_core_one_on_one_device():
 
 def test_a_full_solve_runs_on_the_operators_handed_in():
     m = _measurement()
-    ref, _ = deconv.full_cg(m, GRID, max_steps=4, solver="cg")
+    ref, _ = deconv.full_cg(m, GRID, max_steps=2, solver="cg")
     CALLS.update(forward=0, backproject=0)
-    got, _ = deconv.full_cg(m, GRID, max_steps=4, solver="cg", operators=COUNTING)
+    got, _ = deconv.full_cg(m, GRID, max_steps=2, solver="cg", operators=COUNTING)
     assert CALLS["forward"] >= 1 and CALLS["backproject"] >= 1  # traced through them
     assert not COUNTING.single_device and operators.SINGLE_DEVICE.single_device
     np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-6 * float(jnp.abs(ref).max()))

@@ -29,6 +29,7 @@ from .operators import SINGLE_DEVICE, Operators
 __all__ = ["operators_for", "backproject", "backproject_data", "psf_windows_for",
            "kernel_backend", "run_operators", "FAST_BP"]
 
+
 def operators_for(data) -> Operators:
     """The operators for ``data``: pair-sharded on the mesh the data are sharded over pairs on,
     else :data:`nlosjax.operators.SINGLE_DEVICE` (a tracer, an array on one device, or one
@@ -80,13 +81,10 @@ def _required(fn):  # one object, so the kernel cache's key names one backend
     return functools.partial(fn, required=True)
 
 
-#: kernel options the plan reads itself (the PSFs' backend, the calibration scan)
-PLAN_KERNEL_OPTIONS = ("fast_bp", "lattice_proxy")
-
-
 def kernel_backend(kernel_options) -> tuple[dict, object]:
-    """``(kernel options without the plan's own, the PSF windows they ask for)``
-    (:data:`PLAN_KERNEL_OPTIONS`; ``lattice_proxy`` is read by :func:`nlosjax.plan`)."""
+    """``(kernel options without the plan's own, the PSF windows they ask for)``: the plan
+    reads ``fast_bp`` (the PSFs' backend) and ``lattice_proxy`` (the calibration scan,
+    :func:`nlosjax.plan`) itself; the rest go to the kernel."""
     kopts = dict(kernel_options or {})
     windows = psf_windows_for(kopts.pop("fast_bp", "auto"))
     lattice_proxy = kopts.pop("lattice_proxy", True)

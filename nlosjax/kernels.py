@@ -12,6 +12,7 @@ disk keyed by the geometry.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -277,6 +278,16 @@ def rank1(stack):
     return (kernel * sign).reshape(stack.shape[1:]), coef / jnp.where(scale == 0, 1, scale), energy
 
 
+@functools.partial(jax.jit, static_argnames=("how",))
+def _mirrored_rank1(computed, how):
+    """:func:`rank1` of the computed PSFs and their mirror images (``how``: one
+    ``(psf, transpose, flip_x, flip_y)`` per sample point), as one compiled program. Op by op,
+    a process's first calibration compiled every primitive of the stack and the fit: 2.8 s of
+    a 64² scan's kernel into 64³ on 2 cores, 0.5 s jitted; the whole first calibration went
+    from 9.2 to 8.1 s (mean of 6 alternating fresh runs)."""
+    return rank1(jnp.stack([_apply_op(computed[r], t, fx, fy) for r, t, fx, fy in how]))
+
+
 def _windows_name(windows) -> str:
     """The PSF backend's name in the cache key (a partial names its function)."""
     if windows is None:
@@ -346,8 +357,7 @@ def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: boo
     computed = psf_stack(scan, time, grid, pts[reps], falloff=falloff, interp=interp, power=q,
                          kernel_shape=ks, pair_chunk=pair_chunk, windows=windows,
                          oversample=oversample, desc="kernel PSFs")
-    stack = jnp.stack([_apply_op(computed[r], t, fx, fy) for r, t, fx, fy in how])
-    kernel, coef, energy = rank1(stack)
+    kernel, coef, energy = _mirrored_rank1(computed, tuple(map(tuple, how)))
     info = {"energy_fraction": float(energy), "n_psfs": int(len(pts)),
             "n_psfs_computed": int(len(reps)), "symmetries": ",".join(sym),
             "coefficients": [float(c) for c in np.asarray(coef)],

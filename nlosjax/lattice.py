@@ -105,9 +105,17 @@ def infer_lattice(points, name: str = "scan points") -> WallLattice:
     n = len(p)
     extent = float(max(np.ptp(p[:, 0]), np.ptp(p[:, 1]), 1e-12))
     scale = float(np.max(np.abs(p[:, :2]))) if n else 1.0
-    merge = max(_MERGE_REL * extent, 64 * np.finfo(np.float32).eps * scale)
-    lx, xs = _lines(p[:, 0], merge)
-    ly, ys = _lines(p[:, 1], merge)
+    floor = max(_MERGE_REL * extent, 64 * np.finfo(np.float32).eps * scale)
+
+    def merge(v):
+        # coordinates closer than _NODE_REL of the widest gap share a line (on a lattice the
+        # widest gap is the pitch): files whose points carry µm-level noise (the ZNLOS 64²
+        # capture: 5.6 µm on a 9.5 mm pitch) are still the lattice they were taken on
+        gap = float(np.max(np.diff(np.sort(v)))) if len(v) > 1 else 0.0
+        return max(floor, _NODE_REL * gap)
+
+    lx, xs = _lines(p[:, 0], merge(p[:, 0]))
+    ly, ys = _lines(p[:, 1], merge(p[:, 1]))
     n_x, n_y = len(xs), len(ys)
     if n_x < 2 or n_y < 2:
         raise ValueError(f"{name}: the {n} points lie on {n_x} x-line(s) and {n_y} y-line(s); "

@@ -121,3 +121,21 @@ def test_default_grid_on_the_lattice_columns_when_asked():
     jittered[:, :2] += np.random.default_rng(4).uniform(-0.01, 0.01, (len(pts), 2))
     with pytest.raises(ValueError, match="columns='lattice'"):
         default_grid(nj.Scan.confocal(jittered), time, columns="lattice")
+
+
+def test_a_lattice_with_micrometre_noise_is_the_lattice():
+    # as the ZNLOS 64² capture's points: deviations of 5.6 µm on a 9.5 mm pitch
+    pts, xs, ys = _grid_points()
+    noisy = pts.copy()
+    noisy[:, :2] += np.random.default_rng(2).uniform(-5e-4, 5e-4, (len(pts), 2)) * 0.04
+    wl = infer_lattice(noisy.astype(np.float32))
+    assert wl.shape == (12, 9) and all(wl.uniform)
+    np.testing.assert_allclose(wl.xs, xs, atol=5e-5)
+    assert wl.max_deviation < 1e-3 * 0.04
+
+
+@pytest.mark.data
+def test_the_znlos_capture_is_a_lattice(shared_data):
+    path = shared_data("znlos/T_confocal_64x64.hdf5")
+    m = nj.load(path)
+    assert find_lattice(m.scan.sensor_points).shape == (64, 64)

@@ -5,17 +5,17 @@ the method, registered with it by :func:`nlosjax.reconstruction.register_method`
 one description of the method's options: their names, types, defaults and meanings. From it
 
 * :func:`nlosjax.reconstruct` / :func:`nlosjax.plan` check what a caller passes (unknown names,
-  with the closest known one; values of the wrong type, naming the option) and fill in the
+  listing the known ones; values of the wrong type, naming the option) and fill in the
   defaults, so ``info["options"]`` — the instance itself — is complete by construction;
 * the YAML run configurations (:mod:`nlosjax.config.schema`) read the same names, types and
   defaults.
 
 An instance reads as a mapping (``opts["snr"]``, ``dict(opts)``, ``opts == {...}``) and
-serialises to JSON (:meth:`MethodOptions.to_json`; :func:`nlosjax.io.to_jsonable` takes it as
-the mapping it is). One name means one thing across methods: ``falloff`` is the falloff weight
-of :func:`nlosjax.forward` / :func:`nlosjax.backproject` (in the backprojection of ``bp``,
-``fbp`` and the gram-* methods; the falloff LCT and f-k undo in the data), ``interp`` their time
-kernel, ``pair_chunk`` their memory bound.
+serialises to JSON (:meth:`MethodOptions.to_json`; ``nlosjax._json.to_jsonable``, which the
+writers use, takes it as the mapping it is). One name means one thing across methods:
+``falloff`` is the falloff weight of :func:`nlosjax.forward` / :func:`nlosjax.backproject` (in
+the backprojection of ``bp``, ``fbp`` and the gram-* methods; the falloff LCT and f-k undo in
+the data), ``interp`` their time kernel, ``pair_chunk`` their memory bound.
 """
 
 from __future__ import annotations
@@ -27,13 +27,7 @@ from typing import Any, ClassVar
 from . import typed
 from ._json import to_jsonable
 
-__all__ = ["MethodOptions", "options_error"]
-
-
-def options_error(method: str, exc: typed.FieldError) -> ValueError:
-    """A ``ValueError`` for a caller of ``method`` from a :class:`~nlosjax.typed.FieldError`
-    (its key is the option's name)."""
-    return ValueError(f"options: method {method!r}: {exc}")
+__all__ = ["MethodOptions"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -58,13 +52,6 @@ class MethodOptions(Mapping):
         return {f.name: f.default for f in dataclasses.fields(cls)}
 
     @classmethod
-    def hints(cls) -> dict[str, Any]:
-        """``{option: type hint}``."""
-        import typing
-
-        return typing.get_type_hints(cls, include_extras=True)
-
-    @classmethod
     def of(cls, options: Mapping | None = None, **kw) -> MethodOptions:
         """The options of a call: ``options`` and ``kw`` checked against the fields (an unknown
         name or a value of the wrong type raises ``ValueError`` naming the option and the
@@ -76,8 +63,8 @@ class MethodOptions(Mapping):
                              f"{sorted(cls.names())}")
         try:
             return typed.build(cls, given)
-        except typed.FieldError as exc:
-            raise options_error(cls.method, exc) from None
+        except typed.FieldError as exc:  # its key is the option's name
+            raise ValueError(f"options: method {cls.method!r}: {exc}") from None
 
     def replace(self, **changes) -> MethodOptions:
         """A copy with ``changes`` (checked as :meth:`of` checks them)."""

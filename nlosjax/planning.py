@@ -626,7 +626,7 @@ def _kernel_capture(meas, opts, info):
 
 def _plan_kernel(meas, grid, opts, arrays, info):
     from .backends import kernel_backend
-    from .deconv import gram_kernel
+    from .deconv import gram_kernel, kernel_summary
 
     t = _time.perf_counter()
     kopts, windows = kernel_backend(opts.get("kernel_options"))
@@ -639,7 +639,7 @@ def _plan_kernel(meas, grid, opts, arrays, info):
     energy = k.info.get("energy_fraction")
     info.update(kernel=k.method, fft_shape=G.fft_shape,
                 kernel_error=None if energy is None else float(1.0 - energy),
-                kernel_info={kk: v for kk, v in k.info.items() if not isinstance(v, list)})
+                kernel_info=kernel_summary(k))
     return G
 
 

@@ -95,8 +95,8 @@ def numbers_in(v):
     if isinstance(v, dict):
         return {k: numbers_in(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return type(v)(numbers_in(x) for x in v) if isinstance(v, tuple) else \
-            [numbers_in(x) for x in v]
+        out = [numbers_in(x) for x in v]
+        return tuple(out) if isinstance(v, tuple) else out
     return numeric_string(v)
 
 

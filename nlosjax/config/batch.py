@@ -58,8 +58,8 @@ from typing import Any
 
 import numpy as np
 
+from .._json import to_jsonable as _jsonable
 from .._platform import cpu_model
-from ..io._common import to_jsonable as _jsonable
 from ..io.atomic import is_temp_name, write_text_atomic
 from ..progress import progress
 from . import schema as S

@@ -11,8 +11,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .._json import to_jsonable  # noqa: F401  (the core's, used by the readers and writers)
-
 __all__ = [
     "C",
     "FormatError",

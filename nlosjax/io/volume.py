@@ -24,7 +24,7 @@ Layout (HDF5, every length in metres):
 ========================  ==================================================================
 
 The tal files nlosjax writes use ``nlosjax_kind`` for the *scan* kind, so the file kind has its
-own name, ``nlosjax_file``. ``info`` is written through :func:`nlosjax.io._common.to_jsonable`:
+own name, ``nlosjax_file``. ``info`` is written through :func:`nlosjax._json.to_jsonable`:
 numpy/JAX values become numbers and lists, non-finite floats ``null``, tuples lists and any
 other object its ``repr``, so every ``info`` writes, and reads back as plain JSON values.
 
@@ -39,9 +39,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .._json import to_jsonable
 from ..geometry import VolumeGrid
 from ..reconstruction import Reconstruction
-from ._common import FormatError, float_array, to_jsonable
+from ._common import FormatError, float_array
 
 __all__ = ["FILE_KIND", "FORMAT_VERSION", "write_reconstruction", "read_reconstruction",
            "is_reconstruction"]

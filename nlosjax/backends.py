@@ -10,7 +10,8 @@ choices that depend on where the data live or on the scan's structure are made h
   one ``psum`` per backprojection;
 * the PSFs of a sampled kernel on a confocal lattice are backprojected by the O(n³ log n)
   confocal backprojection (:func:`nlosjax.baselines.fastbp.psf_windows`) instead of the
-  voxel-driven one.
+  voxel-driven one, and those of an exhaustive (5-D) scan come from histograms of path
+  differences (:func:`nlosjax.baselines.histpsf.histogram_psf_windows`): :func:`fast_psf_windows`.
 
 ``nj.backproject`` and ``nj.backproject_data`` are this module's: as the core's, and sharded
 when the data are.
@@ -27,6 +28,7 @@ from .measurement import Measurement
 from .operators import SINGLE_DEVICE, Operators
 
 __all__ = ["operators_for", "backproject", "backproject_data", "psf_windows_for",
+           "fast_psf_windows", "psf_route",
            "kernel_backend", "run_operators", "FAST_BP"]
 
 
@@ -63,17 +65,62 @@ def backproject(measurement: Measurement, grid: VolumeGrid, **options):
 
 def psf_windows_for(fast_bp="auto"):
     """The backprojection of a sampled kernel's PSF windows for the kernel option ``fast_bp``:
-    ``"auto"`` (default) the fast confocal one where it applies (it returns ``None`` on other
-    scans, and the PSFs are then voxel-driven), ``True`` the fast one or an error naming the
-    option, ``False`` ``None`` (the exact voxel-driven PSFs)."""
+    ``"auto"`` (default) :func:`fast_psf_windows` (the fast confocal one on a confocal
+    lattice, the histogram one on an exhaustive scan of 4,096 pairs or more; elsewhere it
+    returns ``None`` and the PSFs are voxel-driven), ``True`` one of those or an error naming
+    the option, ``False`` ``None`` (the exact voxel-driven PSFs)."""
     if fast_bp not in FAST_BP:
         raise ValueError(f"kernel_options['fast_bp']: expected 'auto', True or False, got "
                          f"{fast_bp!r}")
     if fast_bp is False:
         return None
-    from .baselines.fastbp import psf_windows
+    return fast_psf_windows if fast_bp == "auto" else _required(fast_psf_windows)
 
-    return psf_windows if fast_bp == "auto" else _required(psf_windows)
+
+def psf_route(scan: Scan, time: TimeAxis, fast_bp="auto") -> tuple[str, str]:
+    """``(backend, why)``: which backend :func:`fast_psf_windows` runs for this scan under
+    ``fast_bp`` — ``"fast-confocal"``, ``"histogram"`` or ``"voxel"`` (the exact PSFs) — and
+    why, with the backend's measured error against the exact PSFs."""
+    from .baselines.fastbp import fast_backprojection_applies
+    from .baselines.histpsf import MIN_PAIRS, histogram_psfs_apply
+
+    if fast_bp is False:
+        return "voxel", "fast_bp=False: the exact voxel-driven PSFs"
+    probe = VolumeGrid([-1e3, -1e3, 1e3], [1e3, 1e3, 1e3 + 1.0], (1, 1, 1))  # far in front
+    if fast_backprojection_applies(scan, probe):
+        return "fast-confocal", ("a confocal lattice on a planar wall: the PSFs by the fast "
+                                 "confocal backprojection (~1 % from the exact ones)")
+    why = histogram_psfs_apply(scan, time)
+    if why is None and (scan.n_pairs >= MIN_PAIRS or fast_bp is True):
+        return "histogram", (f"an exhaustive scan of {scan.n_pairs} pairs: the PSFs from "
+                             "histograms of path differences (0.7 % from the exact ones at "
+                             "16²×16² pairs, 2–3 % at 8²×8²; the error falls as 1/√pairs)")
+    if why is None:
+        why = f"{scan.n_pairs} pairs, fewer than {MIN_PAIRS} (the exact PSFs are cheap)"
+    return "voxel", f"the exact voxel-driven PSFs: no fast backend applies ({why})"
+
+
+def fast_psf_windows(scan: Scan, time: TimeAxis, los, shape, voxel_size, datas, *,
+                     required: bool = False, **options):
+    """A sampled kernel's PSF windows (the ``windows`` of :func:`nlosjax.gram.psf_stack`) by
+    the first backend that applies: the fast confocal backprojection
+    (:func:`nlosjax.baselines.fastbp.psf_windows`: a confocal lattice on a planar wall, ~1 %
+    from the exact PSFs), then the path-difference histograms of an exhaustive scan
+    (:func:`nlosjax.baselines.histpsf.histogram_psf_windows`: 0.7 % at 16²×16² pairs, 2–3 %
+    at 8²×8²; ``required`` lifts its 4,096-pair floor). ``None`` where neither applies (the
+    exact voxel-driven PSFs), or with ``required=True`` an error naming ``fast_bp``."""
+    from .baselines.fastbp import psf_windows as confocal
+    from .baselines.histpsf import histogram_psf_windows
+
+    out = confocal(scan, time, los, shape, voxel_size, datas, **options)
+    if out is None:
+        out = histogram_psf_windows(scan, time, los, shape, voxel_size, datas, **options,
+                                    **({"min_pairs": 0} if required else {}))
+    if out is None and required:
+        raise ValueError("fast_bp=True: no fast PSF backend applies to this scan (the fast "
+                         "confocal one needs a confocal lattice on a planar wall, the "
+                         "histogram one an exhaustive scan and falloff=False)")
+    return out
 
 
 @functools.cache

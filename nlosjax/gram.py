@@ -106,6 +106,8 @@ def psf(scan: Scan, time: TimeAxis, grid: VolumeGrid, point, *, falloff: bool = 
         on a planar wall; ~1 % error on a PSF at 2× time oversampling), called as
         ``windows(scan, time, los, kernel_shape, voxel_size, transients, z_min=, interp=,
         oversample=, dtype=, progress=)`` and returning ``None`` where it does not apply.
+        Another: the 5-D PSFs from histograms of path differences
+        (:func:`nlosjax.baselines.histpsf.histogram_psf_windows`, ~0.7 % at 16²×16² pairs).
         Default (``None``): the exact voxel-driven operator, the exact Gram column. The core
         never picks one itself; :func:`nlosjax.plan` does
         (:func:`nlosjax.backends.psf_windows_for`).

@@ -316,9 +316,11 @@ def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: boo
     windows : callable, optional
         A backend's backprojection of the PSF windows (:func:`nlosjax.gram.psf_stack`), e.g.
         :func:`nlosjax.baselines.fastbp.psf_windows`, the fast confocal one (it cut the
-        calibration for the paper's bunny on a 64×64×32 grid from 165 s to 20–40 s here);
-        default the exact voxel-driven PSFs. :func:`nlosjax.plan` passes the fast one where
-        it applies (``fast_bp="auto"``, :func:`nlosjax.backends.psf_windows_for`).
+        calibration for the paper's bunny on a 64×64×32 grid from 165 s to 20–40 s here), or
+        :func:`nlosjax.baselines.histpsf.histogram_psf_windows` for exhaustive (5-D) scans
+        (a 16²×16² scan into 32³: 277 s → ~10 s); default the exact voxel-driven PSFs.
+        :func:`nlosjax.plan` passes the fast ones where they apply (``fast_bp="auto"``,
+        :func:`nlosjax.backends.fast_psf_windows`).
     oversample : float
         The fast PSFs' ladder nodes per time bin (:func:`nlosjax.gram.psf_stack`). 1 (default,
         the backprojection's own): the kernel within 0.8 % of the exact PSFs' on a 32×32 scan

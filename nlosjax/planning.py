@@ -633,12 +633,19 @@ def _kernel_capture(meas, grid, opts, info):
 
 
 def _plan_kernel(meas, grid, opts, arrays, info):
-    from .backends import kernel_backend
+    from .backends import kernel_backend, psf_route
     from .deconv import gram_kernel, kernel_summary
 
     t = _time.perf_counter()
     kopts, windows = kernel_backend(opts.get("kernel_options"))
-    k = gram_kernel(_kernel_capture(meas, grid, opts, info), grid, opts["kernel"],
+    capture = _kernel_capture(meas, grid, opts, info)
+    if isinstance(opts["kernel"], str) and opts["kernel"] == "sampled":
+        route = psf_route(capture.scan, capture.time,
+                          (opts.get("kernel_options") or {}).get("fast_bp", "auto"))
+        if bool(opts["falloff"]):  # psf_stack backprojects AᵀA's PSFs voxel by voxel
+            route = ("voxel", "falloff=True: the exact voxel-driven PSFs of AᵀA")
+        info["kernel_psfs"], info["kernel_psfs_reason"] = route
+    k = gram_kernel(capture, grid, opts["kernel"],
                     falloff=bool(opts["falloff"]), interp=opts["interp"], kernel_options=kopts,
                     pair_chunk=opts.get("pair_chunk"), windows=windows)
     G = jax.block_until_ready(k.operator(grid, dtype=meas.data.dtype))

@@ -9,7 +9,6 @@ import pytest
 
 import nlosjax as nj
 from nlosjax import backends, deconv, operators
-from nlosjax.baselines import fastbp
 from nlosjax.staged import run_method
 
 SCAN = nj.Scan.confocal(nj.Scan.grid((0.0, 0.0), 0.6, (6, 6)))
@@ -68,11 +67,28 @@ def test_the_stage_by_stage_run_names_its_operators():
 
 def test_psf_windows_follow_the_kernel_option():
     assert backends.psf_windows_for(False) is None
-    assert backends.psf_windows_for("auto") is fastbp.psf_windows
+    assert backends.psf_windows_for("auto") is backends.fast_psf_windows
     assert backends.psf_windows_for(True) is backends.psf_windows_for(True)  # one key
     with pytest.raises(ValueError, match="fast_bp"):
         backends.psf_windows_for("yes")
     kopts, windows = backends.kernel_backend({"fast_bp": False, "n_samples": 1})
     assert kopts == {"n_samples": 1} and windows is None
     ops, kopts = backends.run_operators(np.zeros(3), {"cache": False})
-    assert ops.psf_windows is fastbp.psf_windows and kopts == {"cache": False}
+    assert ops.psf_windows is backends.fast_psf_windows and kopts == {"cache": False}
+
+
+def test_the_psf_route_names_the_backend_that_applies_and_why():
+    wall = nj.Scan.grid((0.0, 0.0), 0.5, (8, 8))
+    five_d = nj.Scan.exhaustive(wall, wall)
+    small = nj.Scan.exhaustive(wall[:3], wall[3:9])
+    assert backends.psf_route(nj.Scan.confocal(wall, grid_shape=(8, 8)), TIME)[0] == \
+        "fast-confocal"
+    route, why = backends.psf_route(five_d, TIME)
+    assert route == "histogram" and "4096 pairs" in why
+    route, why = backends.psf_route(small, TIME)
+    assert route == "voxel" and "18 pairs" in why
+    assert backends.psf_route(small, TIME, True)[0] == "histogram"  # fast_bp=True: any size
+    assert backends.psf_route(five_d, TIME, False)[0] == "voxel"
+    jittered = nj.Scan.confocal(wall + np.random.default_rng(0).uniform(-0.01, 0.01, wall.shape)
+                                * [1, 1, 0])
+    assert backends.psf_route(jittered, TIME)[0] == "voxel"

@@ -472,8 +472,31 @@ def test_psf_by_fast_backprojection_matches_the_exact_column():
     err = float(jnp.linalg.norm(fast - exact) / jnp.linalg.norm(exact))
     assert err < 1e-2
     other = nj.Scan.exhaustive(scan.sensor_points[:3], scan.sensor_points[3:9])
+    bare = nj.Scan.confocal(scan.sensor_points[:40])  # no lattice: no fast backend
     with pytest.raises(ValueError, match="fast_bp"):
-        gram.psf(other, TIME, grid, (0.0, 0.0, 0.4), windows=psf_windows_for(True))
+        gram.psf(bare, TIME, grid, (0.0, 0.0, 0.4), windows=psf_windows_for(True))
     # "auto": the voxel-driven PSF where the fast one does not apply
     auto = gram.psf(other, TIME, grid, (0.0, 0.0, 0.4), windows=psf_windows_for("auto"))
     np.testing.assert_array_equal(auto, gram.psf(other, TIME, grid, (0.0, 0.0, 0.4)))
+
+
+@pytest.mark.parametrize("interp, bound", [("linear", 0.04), ("nearest", 0.12)])
+def test_histogram_psfs_of_an_exhaustive_scan_match_the_exact_columns(interp, bound):
+    """The 5-D PSFs from histograms of path differences (the bin phase averaged) against the
+    exact voxel-driven Gram columns: 2–3 % apart (linear) at 8²×8² pairs, the same total."""
+    wall = nj.Scan.grid((0.0, 0.0), 0.5, (8, 8))
+    scan = nj.Scan.exhaustive(wall, wall)
+    time = nj.TimeAxis(0.0, 0.016 * 0.299792458, 300)
+    grid = nj.VolumeGrid([-0.15, -0.15, 0.2], [0.15, 0.15, 0.5], (10, 10, 10))
+    pts = np.array([[0.0, 0.0, 0.35], [-0.1, -0.1, 0.25], [0.1, 0.0, 0.45]])
+    exact = np.asarray(gram.psf_stack(scan, time, grid, pts, interp=interp))
+    fast = np.asarray(gram.psf_stack(scan, time, grid, pts, interp=interp,
+                                     windows=psf_windows_for("auto")))
+    assert fast.shape == exact.shape
+    for j in range(len(pts)):
+        err = np.linalg.norm(fast[j] - exact[j]) / np.linalg.norm(exact[j])
+        assert err < bound, (j, err)
+        assert abs(fast[j].sum() / exact[j].sum() - 1) < 5e-3, j
+    # the window's centre is the PSF's peak
+    assert np.unravel_index(np.argmax(fast[0]), fast[0].shape) == \
+        np.unravel_index(np.argmax(exact[0]), exact[0].shape)

@@ -111,10 +111,26 @@ def test_default_method_and_info_say_why():
     assert p.info["backprojection"] == "fast-confocal"
     assert "lattice" in p.info["backprojection_reason"]
     assert 0.0 <= p.info["kernel_error"] < 1.0 and p.info["lambda_rule"].startswith("gcv")
+    assert p.info["kernel_psfs"] == "fast-confocal" and "~1 %" in p.info["kernel_psfs_reason"]
     r = nj.reconstruct(capture, p.grid, **NO_CACHE)
     assert r.info["method"] == "gram-wiener" and "method=None" in r.info["method_reason"]
     np.testing.assert_allclose(p(capture), r.albedo, rtol=1e-4,
                                atol=1e-4 * float(jnp.abs(r.albedo).max()))
+
+
+def test_an_exhaustive_scan_plans_histogram_psfs_and_says_so():
+    wall = nj.Scan.grid((0.0, 0.0), 0.6, (8, 8))
+    scan = nj.Scan.exhaustive(wall, wall)
+    rho = np.zeros(GRID.shape)
+    rho[3, 4, 2] = 1.0
+    m = nj.Measurement(scan, TIME, nj.forward(scan, TIME, GRID, rho))
+    one = {"cache": False, "n_samples": 1}
+    p = plan(m, GRID, "gram-wiener", kernel_options=one)
+    assert p.info["kernel_psfs"] == "histogram" and "4096 pairs" in p.info["kernel_psfs_reason"]
+    exact = plan(m, GRID, "gram-wiener", kernel_options={**one, "fast_bp": False})
+    assert exact.info["kernel_psfs"] == "voxel"
+    a, b = np.asarray(p(m)), np.asarray(exact(m))
+    assert np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.99
 
 
 def test_lattice_inferred_from_shuffled_and_mirrored_points():

@@ -12,7 +12,6 @@ disk keyed by the geometry.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
 import os
@@ -278,14 +277,38 @@ def rank1(stack):
     return (kernel * sign).reshape(stack.shape[1:]), coef / jnp.where(scale == 0, 1, scale), energy
 
 
-@functools.partial(jax.jit, static_argnames=("how",))
+def _mirror_sources(how, shape) -> tuple[np.ndarray, np.ndarray]:
+    """For every sample point (``how``: ``(psf, transpose, flip_x, flip_y)``), the computed
+    PSF it reads and, per lateral cell ``(i, j)`` of a ``shape`` kernel, the flat lateral
+    index it reads there: :func:`_apply_op` as a gather, ``(n,)`` and ``(n, kx·ky)``."""
+    kx, ky = int(shape[0]), int(shape[1])
+    i, j = np.meshgrid(np.arange(kx), np.arange(ky), indexing="ij")
+    rows, src = [], []
+    for r, t, fx, fy in how:
+        a = kx - 1 - i if fx else i  # the flips act after the transpose
+        b = ky - 1 - j if fy else j
+        a, b = (b, a) if t else (a, b)
+        rows.append(r)
+        src.append((a * ky + b).ravel())
+    return np.asarray(rows, np.int32), np.asarray(src, np.int32)
+
+
+@jax.jit
+def _gathered_rank1(computed, rows, src):
+    """:func:`rank1` of the PSFs ``computed[rows]`` read at the lateral cells ``src`` (their
+    mirror images), as one compiled program whose shape depends on the array shapes only."""
+    n, kx, ky, kz = computed.shape
+    flat = computed.reshape(n, kx * ky, kz)
+    return rank1(flat[rows[:, None], src].reshape(rows.shape[0], kx, ky, kz))
+
+
 def _mirrored_rank1(computed, how):
     """:func:`rank1` of the computed PSFs and their mirror images (``how``: one
-    ``(psf, transpose, flip_x, flip_y)`` per sample point), as one compiled program. Op by op,
-    a process's first calibration compiled every primitive of the stack and the fit: 2.8 s of
-    a 64² scan's kernel into 64³ on 2 cores, 0.5 s jitted; the whole first calibration went
-    from 9.2 to 8.1 s (mean of 6 alternating fresh runs)."""
-    return rank1(jnp.stack([_apply_op(computed[r], t, fx, fy) for r, t, fx, fy in how]))
+    ``(psf, transpose, flip_x, flip_y)`` per sample point). One gather reads every mirror
+    image, so the compiled program does not grow with the orbits (the 27 flips and transposes
+    as one program each took 1.3 s of a 64² scan's first calibration into 64³ to compile)."""
+    rows, src = _mirror_sources(how, computed.shape[1:3])
+    return _gathered_rank1(computed, jnp.asarray(rows), jnp.asarray(src))
 
 
 def _windows_name(windows) -> str:

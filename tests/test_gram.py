@@ -497,6 +497,22 @@ def test_histogram_psfs_of_an_exhaustive_scan_match_the_exact_columns(interp, bo
         err = np.linalg.norm(fast[j] - exact[j]) / np.linalg.norm(exact[j])
         assert err < bound, (j, err)
         assert abs(fast[j].sum() / exact[j].sum() - 1) < 5e-3, j
+    if interp == "linear":  # no planar wall assumed: a wall rippled by ±2 cm
+        bumpy = wall + np.random.default_rng(1).uniform(-0.02, 0.02, wall.shape) * [0, 0, 1]
+        other = nj.Scan.exhaustive(bumpy, bumpy)
+        e = np.asarray(gram.psf_stack(other, time, grid, pts[:1]))[0]
+        f = np.asarray(gram.psf_stack(other, time, grid, pts[:1],
+                                      windows=psf_windows_for("auto")))[0]
+        assert np.linalg.norm(f - e) / np.linalg.norm(e) < bound
+    # a time axis that cuts the paths through a point: the exact PSFs, or with
+    # fast_bp=True an error that says so
+    short = nj.TimeAxis(0.0, time.bin_width, 150)
+    auto = gram.psf_stack(scan, short, grid, pts[:1], interp=interp,
+                          windows=psf_windows_for("auto"))
+    np.testing.assert_array_equal(auto, gram.psf_stack(scan, short, grid, pts[:1],
+                                                       interp=interp))
+    with pytest.raises(ValueError, match="cuts the paths"):
+        gram.psf_stack(scan, short, grid, pts[:1], interp=interp, windows=psf_windows_for(True))
     # the window's centre is the PSF's peak
     assert np.unravel_index(np.argmax(fast[0]), fast[0].shape) == \
         np.unravel_index(np.argmax(exact[0]), exact[0].shape)

@@ -67,8 +67,9 @@ def histogram_psf_windows(scan: Scan, time: TimeAxis, los, shape, voxel_size, da
                           min_pairs: int = MIN_PAIRS):
     """The PSF windows of a sampled kernel for an exhaustive scan (the ``windows`` backend of
     :func:`nlosjax.gram.psf_stack`), or ``None`` where they do not apply
-    (:func:`histogram_psfs_apply`, or fewer than ``min_pairs`` pairs, where the exact PSFs
-    are cheap and the bin phases average less well). ``required=True`` raises instead.
+    (:func:`histogram_psfs_apply`, fewer than ``min_pairs`` pairs, where the exact PSFs
+    are cheap and the bin phases average less well, or a time axis that cuts the paths
+    through a PSF point). ``required=True`` raises instead.
 
     Parameters
     ----------
@@ -106,6 +107,11 @@ def histogram_psf_windows(scan: Scan, time: TimeAxis, los, shape, voxel_size, da
     c = np.array(shape) // 2
     points = los + (c + 0.5) * h
     w = float(time.bin_width)
+    why = _window_misses(scan, time, points)
+    if why is not None:
+        if required:
+            raise ValueError(f"fast_bp=True: the histogram PSFs do not apply: {why}")
+        return None
     q = max(1, int(round(CELLS_PER_BIN * float(oversample))))
     order = 3 if interp == "linear" else 1
     # every window has one shape about its point: one histogram length for all
@@ -131,6 +137,24 @@ def histogram_psf_windows(scan: Scan, time: TimeAxis, los, shape, voxel_size, da
     out = [run(lasers, sensors, jnp.asarray(points[j], dtype), offs, jnp.asarray(w / q, dtype)
                ).reshape(-1)[:n_vox].reshape(shape) for j in it]
     return jnp.stack(out)
+
+
+def _window_misses(scan: Scan, time: TimeAxis, points) -> str | None:
+    """Why the time axis cuts some pair's path through a PSF point (the exact PSF then lacks
+    that pair, the histograms do not), or ``None``. The paths of an exhaustive scan through
+    ``x`` span exactly ``[min α + min β, max α + max β]``; a bin of margin for the time
+    kernels. (A plan crops the time axis to the bins its grid reaches, which covers them.)"""
+    lasers = np.asarray(scan.laser_points, np.float64)
+    sensors = np.asarray(scan.sensor_points, np.float64)
+    t0, w, n = float(time.t0), float(time.bin_width), int(time.n_bins)
+    for x in np.asarray(points, np.float64):
+        a = np.linalg.norm(lasers - x[None], axis=1)
+        b = np.linalg.norm(sensors - x[None], axis=1)
+        first, last = (a.min() + b.min() - t0) / w, (a.max() + b.max() - t0) / w
+        if first < 1.0 or last > n - 1.0:
+            return (f"the time axis (bins 0…{n}) cuts the paths through the PSF point "
+                    f"{np.round(x, 4).tolist()} (bins {first:.1f}…{last:.1f})")
+    return None
 
 
 @functools.cache

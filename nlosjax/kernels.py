@@ -208,8 +208,10 @@ def _mirror_symmetries(scan: Scan, grid: VolumeGrid, n: int, fractions) -> tuple
              "xy": lambda q: np.stack([c[0] + q[:, 1] - c[1], c[1] + q[:, 0] - c[0], q[:, 2]], 1)}
     out = []
     for name, move in moves.items():
+        # float32 corners: their extents differ by rounding (1.00000002 against 1 for a
+        # float32 box [0.1, 1.1] × [−0.3, 0.7]), far below the 10⁻⁵ the points are held to
         if name == "xy" and not (grid.shape[0] == grid.shape[1] and
-                                 np.isclose(hi[0] - lo[0], hi[1] - lo[1], rtol=1e-9)):
+                                 np.isclose(hi[0] - lo[0], hi[1] - lo[1], rtol=1e-6)):
             continue
         if name in ("x", "y") and not mirrors["xy".index(name)]:
             continue

@@ -195,6 +195,18 @@ def test_sampled_kernel_from_one_psf_per_mirror_orbit_equals_all_27(monkeypatch,
     assert abs(k.info["energy_fraction"] - full.info["energy_fraction"]) < 16 * EPS32
 
 
+def test_mirror_symmetries_survive_float32_corners_off_the_origin():
+    """A square grid off the origin: its float32 corners give lateral extents that differ by
+    rounding (1.00000002 against 1), still the xy swap's symmetry."""
+    from nlosjax.kernels import _mirror_symmetries
+
+    grid = nj.VolumeGrid([0.1, -0.3, 0.4], [1.1, 0.7, 1.2], (16, 16, 16))
+    scan = nj.Scan.confocal(nj.Scan.grid((0.6, 0.2), 1.0, (8, 8)), grid_shape=(8, 8))
+    assert _mirror_symmetries(scan, grid, 3, None) == ("x", "y", "xy")
+    wider = nj.VolumeGrid([0.1, -0.3, 0.4], [1.1, 0.71, 1.2], (16, 16, 16))  # 1 % wider in y
+    assert "xy" not in _mirror_symmetries(scan, wider, 3, None)
+
+
 def test_kernel_cache_roundtrip(tmp_path):
     k1 = kernels.sampled_kernel(SCAN, TIME, GRID, cache=tmp_path)
     assert not k1.info["cached"] and len(list(tmp_path.glob("*.npz"))) == 1

@@ -12,7 +12,9 @@
   convolution in ``(x, y, (ct/2)²)``, with :func:`fast_backprojection_applies` to decide when it
   can replace the voxel-driven :func:`nlosjax.backproject`;
 * :func:`lattice_grid` — the voxel grid whose lateral voxels are the scan points (the native
-  lattice of LCT and f-k).
+  lattice of LCT and f-k);
+* :mod:`nlosjax.baselines.histpsf` — the PSFs of an exhaustive (5-D) scan from histograms of
+  path differences, for the sampled kernel (seconds instead of minutes).
 
 Importing this package registers the ``"lct"``, ``"fk"`` and ``"phasor"`` methods of
 :func:`nlosjax.reconstruct`.

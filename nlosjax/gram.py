@@ -170,9 +170,11 @@ def psf_stack(scan: Scan, time: TimeAxis, grid: VolumeGrid, points, *, falloff: 
     # straddle the wall are zero, as the volume's never are)
     z_of = centres[:, 2:] + (np.arange(ks[2]) - c[2]) * h[2]
     valid = z_of - h[2] / 2 > wall
+    # one voxel's transients: one pair per step unless asked otherwise (the same values;
+    # the default 8 unrolled scatters compiled in 0.78 s for a 64² scan, one in 0.32 s)
     datas = [forward(scan, time, VolumeGrid(xc - h / 2, xc + h / 2, (1, 1, 1)),
                      jnp.ones((1, 1, 1), dtype), falloff=True, interp=interp,
-                     pair_chunk=pair_chunk) for xc in centres]
+                     pair_chunk=1 if pair_chunk is None else pair_chunk) for xc in centres]
     bar = None if desc is None else (lambda it: progress(it, desc=desc))
     # every kernel grid is a window of one lattice, so their first layer in front of the wall
     # is one depth

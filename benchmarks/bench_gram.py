@@ -44,6 +44,21 @@ def scene(name):
     return Scene.from_parts((mesh, 1.0), name="bunny")
 
 
+def noisy_captures(scan, t, grid, photon_levels, n_samples, *, seed=0, names=("s", "bunny")):
+    """``(scene name, photons, measurement, ground-truth depth, mask)`` for each scene found
+    and photon budget: rendered with SPAD noise (dark and ambient 0.01, 4 mm jitter)."""
+    for name in names:
+        sc = scene(name)
+        if sc is None:
+            continue
+        gt_depth, mask = sc.depth_map(grid)
+        for photons in photon_levels:
+            m = simulate_measurement(scan, t, sc, n_samples, seed=seed,
+                                     noise=SpadNoise(photons=photons, dark=0.01, ambient=0.01,
+                                                     jitter_sigma=0.004))
+            yield name, photons, m, gt_depth, mask
+
+
 def setup(name, quick):
     c = 0.299792458  # m per ns
     if name == "confocal":

@@ -24,12 +24,11 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from bench_gram import machine, scene, setup  # benchmarks/ is the script's folder
+from bench_gram import machine, noisy_captures, setup  # benchmarks/ is the script's folder
 
 import nlosjax as nj
 from nlosjax import kernels, metrics
 from nlosjax.backends import psf_windows_for
-from nlosjax.simulate import SpadNoise, simulate_measurement
 
 
 def _timed(fn, *a, **kw):
@@ -87,20 +86,13 @@ def main():
           f"{1 - exact.info['energy_fraction']:.4f}; PSFs computed "
           f"{fast.info['n_psfs_computed']} of {fast.info['n_psfs']}")
     print(f"{'scene':<8}{'photons':>9}{'kernel':>11}{'rmse mm':>9}{'IoU':>6}")
-    for name in ("s", "bunny"):
-        sc = scene(name)
-        if sc is None:
-            continue
-        gt_depth, mask = sc.depth_map(grid)
-        for photons in (1e5, 1e7):
-            m = simulate_measurement(scan, t, sc, 20_000 if args.quick else 50_000, seed=0,
-                                     noise=SpadNoise(photons=photons, dark=0.01, ambient=0.01,
-                                                     jitter_sigma=0.004))
-            for label, k in (("histogram", fast), ("exact", exact)):
-                r = nj.reconstruct(m, grid, "gram-wiener", kernel=k)
-                s = metrics.score(np.asarray(r.albedo, np.float64), grid, gt_depth, mask)
-                print(f"{name:<8}{photons:>9.0e}{label:>11}{s['depth_rmse'] * 1e3:>9.2f}"
-                      f"{s['iou']:>6.3f}")
+    for name, photons, m, gt_depth, mask in noisy_captures(
+            scan, t, grid, (1e5, 1e7), 20_000 if args.quick else 50_000):
+        for label, k in (("histogram", fast), ("exact", exact)):
+            r = nj.reconstruct(m, grid, "gram-wiener", kernel=k)
+            s = metrics.score(np.asarray(r.albedo, np.float64), grid, gt_depth, mask)
+            print(f"{name:<8}{photons:>9.0e}{label:>11}{s['depth_rmse'] * 1e3:>9.2f}"
+                  f"{s['iou']:>6.3f}")
     fc = first_call(args.quick)
     print(f"first call (fresh process, empty cache): plan + apply {fc['seconds']:.1f} s "
           f"(kernel {fc['kernel_s']:.1f} s, by {fc['psfs']} PSFs) = {fc['seconds'] / t_bp:.2f}× "

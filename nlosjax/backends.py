@@ -77,20 +77,24 @@ def psf_windows_for(fast_bp="auto"):
     return fast_psf_windows if fast_bp == "auto" else _required(fast_psf_windows)
 
 
-def psf_route(scan: Scan, time: TimeAxis, fast_bp="auto") -> tuple[str, str]:
+def psf_route(scan: Scan, time: TimeAxis, fast_bp="auto", falloff: bool = False
+              ) -> tuple[str, str]:
     """``(backend, why)``: which backend :func:`fast_psf_windows` runs for this scan under
     ``fast_bp`` — ``"fast-confocal"``, ``"histogram"`` or ``"voxel"`` (the exact PSFs) — and
-    why, with the backend's measured error against the exact PSFs."""
+    why, with the backend's measured error against the exact PSFs. ``falloff=True`` (the
+    Gram ``AᵀA``): the exact PSFs, the only ones :func:`nlosjax.gram.psf_stack` computes."""
     from .baselines.fastbp import fast_backprojection_applies
     from .baselines.histpsf import MIN_PAIRS, histogram_psfs_apply
 
     if fast_bp is False:
         return "voxel", "fast_bp=False: the exact voxel-driven PSFs"
+    if falloff:
+        return "voxel", "falloff=True: the exact voxel-driven PSFs of AᵀA"
     probe = VolumeGrid([-1e3, -1e3, 1e3], [1e3, 1e3, 1e3 + 1.0], (1, 1, 1))  # far in front
     if fast_backprojection_applies(scan, probe):
         return "fast-confocal", ("a confocal lattice on a planar wall: the PSFs by the fast "
                                  "confocal backprojection (~1 % from the exact ones)")
-    why = histogram_psfs_apply(scan, time)
+    why = histogram_psfs_apply(scan)
     if why is None and (scan.n_pairs >= MIN_PAIRS or fast_bp is True):
         return "histogram", (f"an exhaustive scan of {scan.n_pairs} pairs: the PSFs from "
                              "histograms of path differences (0.7 % from the exact ones at "
@@ -115,7 +119,7 @@ def fast_psf_windows(scan: Scan, time: TimeAxis, los, shape, voxel_size, datas, 
     out = confocal(scan, time, los, shape, voxel_size, datas, **options)
     if out is None:
         # fast_bp=True on an exhaustive scan: the histograms at any size, or their reason
-        exhaustive = required and histogram_psfs_apply(scan, time) is None
+        exhaustive = required and histogram_psfs_apply(scan) is None
         out = histogram_psf_windows(scan, time, los, shape, voxel_size, datas, **options,
                                     **({"min_pairs": 0, "required": True} if exhaustive
                                        else {}))

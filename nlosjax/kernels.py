@@ -248,17 +248,6 @@ def _orbits(n: int, symmetries) -> tuple[np.ndarray, list]:
     return np.asarray(reps), how
 
 
-def _apply_op(psf, transpose, flip_x, flip_y):
-    """A PSF under a lateral symmetry: the lateral axes swapped, then flipped."""
-    if transpose:
-        psf = jnp.transpose(psf, (1, 0, 2))
-    if flip_x:
-        psf = psf[::-1]
-    if flip_y:
-        psf = psf[:, ::-1]
-    return psf
-
-
 def rank1(stack):
     """Best rank-1 fit of the rows of ``stack`` (n, K): ``(kernel, coefficients, energy)``.
 
@@ -282,7 +271,8 @@ def rank1(stack):
 def _mirror_sources(how, shape) -> tuple[np.ndarray, np.ndarray]:
     """For every sample point (``how``: ``(psf, transpose, flip_x, flip_y)``), the computed
     PSF it reads and, per lateral cell ``(i, j)`` of a ``shape`` kernel, the flat lateral
-    index it reads there: :func:`_apply_op` as a gather, ``(n,)`` and ``(n, kx·ky)``."""
+    index it reads there (the lateral axes swapped, then flipped), ``(n,)`` and
+    ``(n, kx·ky)``."""
     kx, ky = int(shape[0]), int(shape[1])
     i, j = np.meshgrid(np.arange(kx), np.arange(ky), indexing="ij")
     rows, src = [], []
@@ -343,7 +333,7 @@ def sampled_kernel(scan: Scan, time: TimeAxis, grid: VolumeGrid, *, falloff: boo
         :func:`nlosjax.baselines.fastbp.psf_windows`, the fast confocal one (it cut the
         calibration for the paper's bunny on a 64×64×32 grid from 165 s to 20–40 s here), or
         :func:`nlosjax.baselines.histpsf.histogram_psf_windows` for exhaustive (5-D) scans
-        (a 16²×16² scan into 32³: 277 s → ~10 s); default the exact voxel-driven PSFs.
+        (a 16²×16² scan into 32³: 280–288 s → 13–16 s); default the exact voxel-driven PSFs.
         :func:`nlosjax.plan` passes the fast ones where they apply (``fast_bp="auto"``,
         :func:`nlosjax.backends.fast_psf_windows`).
     oversample : float

@@ -640,11 +640,9 @@ def _plan_kernel(meas, grid, opts, arrays, info):
     kopts, windows = kernel_backend(opts.get("kernel_options"))
     capture = _kernel_capture(meas, grid, opts, info)
     if isinstance(opts["kernel"], str) and opts["kernel"] == "sampled":
-        route = psf_route(capture.scan, capture.time,
-                          (opts.get("kernel_options") or {}).get("fast_bp", "auto"))
-        if bool(opts["falloff"]):  # psf_stack backprojects AᵀA's PSFs voxel by voxel
-            route = ("voxel", "falloff=True: the exact voxel-driven PSFs of AᵀA")
-        info["kernel_psfs"], info["kernel_psfs_reason"] = route
+        info["kernel_psfs"], info["kernel_psfs_reason"] = psf_route(
+            capture.scan, capture.time,
+            (opts.get("kernel_options") or {}).get("fast_bp", "auto"), bool(opts["falloff"]))
     k = gram_kernel(capture, grid, opts["kernel"],
                     falloff=bool(opts["falloff"]), interp=opts["interp"], kernel_options=kopts,
                     pair_chunk=opts.get("pair_chunk"), windows=windows)

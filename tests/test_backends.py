@@ -89,6 +89,7 @@ def test_the_psf_route_names_the_backend_that_applies_and_why():
     assert route == "voxel" and "18 pairs" in why
     assert backends.psf_route(small, TIME, True)[0] == "histogram"  # fast_bp=True: any size
     assert backends.psf_route(five_d, TIME, False)[0] == "voxel"
+    assert backends.psf_route(five_d, TIME, falloff=True)[0] == "voxel"  # AᵀA: exact PSFs
     jittered = nj.Scan.confocal(wall + np.random.default_rng(0).uniform(-0.01, 0.01, wall.shape)
                                 * [1, 1, 0])
     assert backends.psf_route(jittered, TIME)[0] == "voxel"

@@ -47,17 +47,13 @@ CELLS_PER_BIN = 4
 _CHUNK_ELEMENTS = 1 << 22  # voxels per step × (cells + points): ~16 MB per float32 array
 
 
-def histogram_psfs_apply(scan: Scan, time: TimeAxis, *, falloff: bool = False,
-                         cosines: bool = False) -> str | None:
+def histogram_psfs_apply(scan: Scan) -> str | None:
     """Why the histogram PSFs do not apply to this scan, or ``None`` where they do: an
-    exhaustive scan (every laser with every sensor), the alternative Gram (``falloff=False``:
-    the backprojection without falloff), no wall cosines."""
+    exhaustive scan (every laser with every sensor). They are the PSFs of the alternative
+    Gram without wall cosines, the only ones :func:`nlosjax.gram.psf_stack` asks a backend
+    for."""
     if scan.kind != "exhaustive":
         return f"the scan is {scan.kind}, not exhaustive (every laser with every sensor)"
-    if falloff:
-        return "falloff=True (the histogram PSFs are those of the alternative Gram)"
-    if cosines:
-        return "cosines=True (the histogram PSFs leave out the wall cosines)"
     return None
 
 
@@ -93,25 +89,21 @@ def histogram_psf_windows(scan: Scan, time: TimeAxis, los, shape, voxel_size, da
     (n, *shape) array, or None
     """
     del datas, z_min
-    why = histogram_psfs_apply(scan, time)
+    h = np.asarray(voxel_size, np.float64)
+    shape = tuple(int(k) for k in shape)
+    c = np.array(shape) // 2
+    points = np.asarray(los, np.float64).reshape(-1, 3) + (c + 0.5) * h
+    why = histogram_psfs_apply(scan)
     if why is None and scan.n_pairs < min_pairs:
         why = f"{scan.n_pairs} pairs (fewer than {min_pairs}: the exact PSFs are cheap)"
+    if why is None:
+        why = _window_misses(scan, time, points)
     if why is not None:
         if required:
             raise ValueError(f"fast_bp=True: the histogram PSFs do not apply: {why}")
         return None
     dtype = jnp.dtype(dtype or jnp.float32)
-    shape = tuple(int(k) for k in shape)
-    h = np.asarray(voxel_size, np.float64)
-    los = np.asarray(los, np.float64).reshape(-1, 3)
-    c = np.array(shape) // 2
-    points = los + (c + 0.5) * h
     w = float(time.bin_width)
-    why = _window_misses(scan, time, points)
-    if why is not None:
-        if required:
-            raise ValueError(f"fast_bp=True: the histogram PSFs do not apply: {why}")
-        return None
     q = max(1, int(round(CELLS_PER_BIN * float(oversample))))
     order = 3 if interp == "linear" else 1
     # every window has one shape about its point: one histogram length for all

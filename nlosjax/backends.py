@@ -114,20 +114,20 @@ def fast_psf_windows(scan: Scan, time: TimeAxis, los, shape, voxel_size, datas, 
     at 8²×8²; ``required`` lifts its 4,096-pair floor). ``None`` where neither applies (the
     exact voxel-driven PSFs), or with ``required=True`` an error naming ``fast_bp``."""
     from .baselines.fastbp import psf_windows as confocal
-    from .baselines.histpsf import histogram_psf_windows, histogram_psfs_apply
+    from .baselines.histpsf import histogram_psf_windows
 
-    out = confocal(scan, time, los, shape, voxel_size, datas, **options)
-    if out is None:
-        # fast_bp=True on an exhaustive scan: the histograms at any size, or their reason
-        exhaustive = required and histogram_psfs_apply(scan) is None
-        out = histogram_psf_windows(scan, time, los, shape, voxel_size, datas, **options,
-                                    **({"min_pairs": 0, "required": True} if exhaustive
-                                       else {}))
-    if out is None and required:
-        raise ValueError("fast_bp=True: no fast PSF backend applies to this scan (the fast "
-                         "confocal one needs a confocal lattice on a planar wall, the "
-                         "histogram one an exhaustive scan and falloff=False)")
-    return out
+    # one decision, the one plan.info reports (psf_route applies the histograms' pair floor
+    # for "auto" and lifts it for fast_bp=True)
+    route, why = psf_route(scan, time, True if required else "auto")
+    if route == "fast-confocal":
+        return confocal(scan, time, los, shape, voxel_size, datas, required=required,
+                        **options)
+    if route == "histogram":
+        return histogram_psf_windows(scan, time, los, shape, voxel_size, datas, min_pairs=0,
+                                     required=required, **options)
+    if required:
+        raise ValueError(f"fast_bp=True: no fast PSF backend applies to this scan: {why}")
+    return None
 
 
 @functools.cache

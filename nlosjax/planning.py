@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _validate as V
 from .geometry import Scan, VolumeGrid
 from .grids import bin_data, find_wall_return, reachable_bins
 from .lattice import find_lattice
@@ -313,7 +314,12 @@ class Plan:
                              "plan with a Measurement (or use nlosjax.reconstruct)")
         arrays = _scan_arrays(scan)
         self._check(data, arrays)
-        return self._fn(self._arrays, data, jnp.asarray(t0, data.dtype), arrays)
+        # under a caller's jit the plan's arrays are closed-over constants: the barrier keeps
+        # XLA from constant-folding the kernel spectrum's reductions (50 s instead of 2 s to
+        # compile a jitted closure over a 64² plan)
+        traced = not all(map(V.is_concrete, jax.tree.leaves((data, t0, arrays))))
+        consts = jax.lax.optimization_barrier(self._arrays) if traced else self._arrays
+        return self._fn(consts, data, jnp.asarray(t0, data.dtype), arrays)
 
     def __call__(self, measurement: Measurement):
         if not isinstance(measurement, Measurement):

@@ -101,6 +101,17 @@ def test_another_capture_of_the_same_shapes_does_not_recompile(capture):
     assert p._fn._cache_size() == size
 
 
+def test_a_jitted_closure_over_a_plan_keeps_its_arrays_from_constant_folding(capture):
+    # under a caller's jit the plan's arrays are constants; XLA folded the kernel spectrum's
+    # reductions at compile time (50 s for a 64² gram-wiener plan) until they were fenced off
+    m = capture
+    p = plan(m, GRID, "gram-wiener", **ANALYTIC)
+    f = jax.jit(lambda d: p.apply(d, m.time.t0, m.scan))
+    assert "optimization_barrier" in f.lower(m.data).as_text()
+    np.testing.assert_allclose(f(m.data), p(m), rtol=1e-5,
+                               atol=1e-6 * float(jnp.abs(p(m)).max()))
+
+
 def test_default_method_and_info_say_why():
     # coarse bins: the derived grid (voxels of half a bin) stays small
     capture = _capture(_points(), time=nj.TimeAxis(0.0, 0.08, 20))

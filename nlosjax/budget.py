@@ -89,6 +89,13 @@ def _fft_shape(shape):
     return tuple(fast_len(n + k - 1) for n, k in zip(shape, _kernel_shape(shape), strict=True))
 
 
+def _apply_shape(shape):
+    from .gram import fast_len
+
+    return tuple(fast_len(max(k, k // 2 + n, k + n - 1 - k // 2))
+                 for n, k in zip(shape, _kernel_shape(shape), strict=True))
+
+
 def _voxel_bp(p: _Problem, target: int, chunk: int, label="backprojection"):
     out = [_Array("padded and chunked copies of the transient", 2 * p.padded_data(), "data"),
            _Array(f"{label} volume and accumulator", 2 * target, "volume"),
@@ -235,6 +242,8 @@ class _Model:
         name, n_fft, n_vol = _GRAM_SOLVE[self.method]
         solve = [_Array(f"padded FFT grid {fs} x {n_fft} ({name})", n_fft * F, "fft"),
                  _Array(f"kernel spectrum on the padded grid {fs}", F, "fft"),
+                 _Array(f"kernel spectrum on the apply grid {_apply_shape(p.grid.shape)}",
+                        p.volume(_apply_shape(p.grid.shape)), "fft"),
                  _Array(f"kernel {ks}", p.volume(ks), "volume"),
                  _Array(f"backprojection and {n_vol} iterate/work volumes",
                         (1 + n_vol) * p.volume(), "volume")]

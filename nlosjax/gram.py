@@ -260,23 +260,34 @@ def _taper_window(f: int, o: int, n: int, width: float) -> np.ndarray:
 class GramOperator(eqx.Module):
     """``G ρ = f ∗ (d(z)·ρ)``: linear 3-D convolution on the volume, via cached ``rfftn``.
 
-    The volume is zero-padded to ``fft_shape`` (≥ volume + kernel − 1 per axis, FFT-friendly)
-    so that the circular convolution equals the linear one; the output is cropped back to the
-    volume (kernel centre at ``kernel_shape // 2``). :meth:`adjoint` is its exact transpose.
+    Two periodic grids hold the kernel's spectrum. ``fft_shape`` (≥ volume + kernel − 1 per
+    axis, FFT-friendly) is the circulant grid of the Fourier-domain solves (:meth:`wiener`,
+    :meth:`precondition`, GCV, the priors), whose pad also carries the volume's extension past
+    its faces. ``apply_shape`` is the smallest grid on which the *cropped* linear convolution is
+    exact: an output voxel ``i`` sees the kernel at offsets ``i − j + o`` (``o`` the kernel
+    centre) for input voxels ``j`` in the volume, which stay within ``[0, k)`` and never wrap
+    when the grid is ``max(k, o + n, k + n − 1 − o)`` long — ``2n − 1`` for the paper's lateral
+    kernel of ``2n − 1`` instead of ``3n − 2``. :meth:`__call__` and :meth:`adjoint` (its exact
+    transpose) run there: 3× fewer FFT points for a 64³ volume (128×128×96 against
+    192×192×128), so each step of an iterative solve costs a third.
 
     Attributes
     ----------
     kernel_hat : complex array
         ``rfftn`` of the zero-padded kernel, shape ``fft_shape[:2] + (fft_shape[2]//2 + 1,)``.
+    apply_hat : complex array
+        The same on ``apply_shape``.
     weight : (n_z,) array
         Depth weight ``d(z)`` applied before the convolution.
     """
 
     kernel_hat: Complex[Array, "fx fy fzh"]
+    apply_hat: Complex[Array, "ax ay azh"]
     weight: Float[Array, " n_z"]
     vol_shape: tuple[int, int, int] = eqx.field(static=True)
     kernel_shape: tuple[int, int, int] = eqx.field(static=True)
     fft_shape: tuple[int, int, int] = eqx.field(static=True)
+    apply_shape: tuple[int, int, int] = eqx.field(static=True)
 
     def __init__(self, kernel, vol_shape, weight=None, fft_shape=None):
         kernel = V.as_float_array(kernel, "kernel")
@@ -294,6 +305,10 @@ class GramOperator(eqx.Module):
                              " (the convolution would wrap around)")
         self.fft_shape = fft_shape
         self.kernel_hat = jnp.fft.rfftn(kernel, s=fft_shape)
+        self.apply_shape = tuple(
+            fast_len(max(k, k // 2 + n, k + n - 1 - k // 2))
+            for n, k in zip(self.vol_shape, self.kernel_shape, strict=True))
+        self.apply_hat = jnp.fft.rfftn(kernel, s=self.apply_shape)
         if weight is None:
             weight = jnp.ones(self.vol_shape[2], kernel.dtype)
         weight = V.as_float_array(weight, "weight")
@@ -317,18 +332,27 @@ class GramOperator(eqx.Module):
         o, n = self._offset, self.vol_shape
         return full[o[0]:o[0] + n[0], o[1]:o[1] + n[1], o[2]:o[2] + n[2]]
 
-    def _embed(self, vol):
-        """Adjoint of :meth:`_crop`: ``vol`` placed at the crop offset of a zero padded array."""
-        o, n, f = self._offset, self.vol_shape, self.fft_shape
+    def _embed(self, vol, shape=None):
+        """Adjoint of :meth:`_crop`: ``vol`` placed at the crop offset of a zero padded array
+        (``shape``: ``fft_shape`` unless given)."""
+        o, n = self._offset, self.vol_shape
+        f = self.fft_shape if shape is None else shape
         return jnp.pad(vol, [(o[i], f[i] - o[i] - n[i]) for i in range(3)])
 
     def _conv(self, vol_padded_at_origin, conj=False):
-        k = jnp.conj(self.kernel_hat) if conj else self.kernel_hat
-        return jnp.fft.irfftn(jnp.fft.rfftn(vol_padded_at_origin) * k, s=self.fft_shape)
+        """Circular convolution on ``apply_shape`` (the grid :meth:`__call__` runs on)."""
+        k = jnp.conj(self.apply_hat) if conj else self.apply_hat
+        return jnp.fft.irfftn(jnp.fft.rfftn(vol_padded_at_origin) * k, s=self.apply_shape)
 
-    def _pad_origin(self, vol):
-        n, f = self.vol_shape, self.fft_shape
+    def _pad_origin(self, vol, shape=None):
+        n = self.vol_shape
+        f = self.fft_shape if shape is None else shape
         return jnp.pad(vol, [(0, f[i] - n[i]) for i in range(3)])
+
+    def scaled(self, c):
+        """This operator times the scalar ``c`` (both spectra scaled)."""
+        return eqx.tree_at(lambda g: (g.kernel_hat, g.apply_hat), self,
+                           (self.kernel_hat * c, self.apply_hat * c))
 
     def _check(self, x, name):
         if x.shape != self.vol_shape:
@@ -338,13 +362,14 @@ class GramOperator(eqx.Module):
     def __call__(self, rho):
         """``f ∗ (d·ρ)`` cropped to the volume."""
         self._check(rho, "rho")
-        return self._crop(self._conv(self._pad_origin(rho * self.weight[None, None, :])))
+        return self._crop(self._conv(self._pad_origin(rho * self.weight[None, None, :],
+                                                      self.apply_shape)))
 
     def adjoint(self, y):
         """Exact transpose: ``d · (f ⋆ y)`` (correlation), restricted to the volume."""
         self._check(y, "y")
         n = self.vol_shape
-        full = self._conv(self._embed(y), conj=True)
+        full = self._conv(self._embed(y, self.apply_shape), conj=True)
         return full[:n[0], :n[1], :n[2]] * self.weight[None, None, :]
 
     def normal(self, rho):

@@ -113,7 +113,7 @@ def normalised_problem(op, b, prior):
     gamma = jnp.sqrt(power_iteration(op, jax.eval_shape(op.adjoint, b).shape, b.dtype))
     gamma = jnp.where(gamma > 0, gamma, 1.0)
     if isinstance(op, GramOperator):  # ADMM needs the Gram operator itself: scale its kernel
-        scaled = eqx.tree_at(lambda g: g.kernel_hat, op, op.kernel_hat / gamma)
+        scaled = op.scaled(1.0 / gamma)
     else:
         scaled = _Scaled(op, 1.0 / gamma)
     prob = LeastSquares(scaled, b / beta, prior)

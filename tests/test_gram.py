@@ -41,6 +41,32 @@ def test_gram_operator_is_linear_convolution_with_exact_adjoint():
         G(jnp.zeros((5, 4, 5)))
 
 
+@pytest.mark.parametrize("kshape", [(9, 7, 5), (8, 6, 4), (3, 2, 13), (11, 1, 6)])
+def test_the_cropped_convolution_runs_exactly_on_the_small_apply_grid(kshape):
+    # kernels wider and narrower than the volume, odd and even: no wrap reaches the crop
+    n = (5, 4, 6)
+    K = RNG.random(kshape)
+    G = gram.GramOperator(K, n)
+    x = RNG.random(n)
+    full = convolve(x, K, mode="full")
+    o = [k // 2 for k in kshape]
+    want = full[o[0]:o[0] + n[0], o[1]:o[1] + n[1], o[2]:o[2] + n[2]]
+    np.testing.assert_allclose(np.asarray(G(jnp.asarray(x))), want, rtol=0,
+                               atol=FFT32 * np.abs(full).max())
+    assert check_adjoint(G, G.adjoint, n, n, n_trials=3) <= FFT32
+    need = [max(k, k // 2 + m, k + m - 1 - k // 2) for m, k in zip(n, kshape, strict=True)]
+    assert all(need[i] <= G.apply_shape[i] < 2 * need[i] for i in range(3))
+    # the scaled operator scales both grids' spectra
+    np.testing.assert_allclose(np.asarray(G.scaled(2.0)(jnp.asarray(x))), 2 * want, rtol=0,
+                               atol=2 * FFT32 * np.abs(full).max())
+
+
+def test_the_papers_kernel_applies_on_a_third_of_the_circulant_grid():
+    grid = nj.VolumeGrid([-0.5, -0.5, 0.3], [0.5, 0.5, 1.3], (64, 64, 64))
+    G = gram.GramOperator(jnp.ones(gram.kernel_shape_for(grid), jnp.float32), grid.shape)
+    assert G.fft_shape == (192, 192, 128) and G.apply_shape == (128, 128, 96)
+
+
 def test_fast_len_is_smooth_and_minimal():
     for n in (1, 7, 11, 97, 209, 313):
         m = gram.fast_len(n)

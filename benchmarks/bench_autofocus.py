@@ -7,9 +7,12 @@ evaluations of the plan, the time, and the focus curve of the unshifted file; a 
 focus has no interior maximum in the window is reported as such (``AutofocusError``).
 
 Captures: a simulated confocal scene of point targets (known t0), the paper's bunny
-(simulated, known t0), and the real SU (``data_s_u.mat``) and toy captures.
+(simulated, known t0), and the real SU (``data_s_u.mat``) and toy captures. SU twice: as
+``nj.load`` reads it (``su``: 2048 bins of 4 ps, its direct wall return in bin 0, which fixes
+the offset with no reconstruction) and as the LCT reference code prepares it (``su-lct``:
+binned 4×, the first 600 native bins, the wall return among them, zeroed: the focus alone).
 
-Run:  python benchmarks/bench_autofocus.py [--quick] [--captures sim,bunny,su,toy]
+Run:  python benchmarks/bench_autofocus.py [--quick] [--captures sim,bunny,su,su-lct,toy]
 """
 
 from __future__ import annotations
@@ -50,11 +53,11 @@ def load(name, quick):
 
     if name == "sim":
         return simulated()
-    if name == "su":
+    if name in ("su", "su-lct"):
         path = DATA / "stanford_lct" / "data_s_u.mat"
         if not path.exists():
             return None
-        m = read_stanford_lct(path, **LCT_REFERENCE)
+        m = nj.load(path) if name == "su" else read_stanford_lct(path, **LCT_REFERENCE)
         m = downsample_grid(m, 2) if quick else m
         n = m.scan.grid_shape[0]
         return m, nj.VolumeGrid([-0.35, -0.35, 0.4], [0.35, 0.35, 1.2], (n, n, 128))
@@ -81,19 +84,22 @@ def run(name, m, grid):
     except tuning.AutofocusError as e:
         c = e.curve
         print(f"  unshifted: {e}")
-        print("  focus curve (shift m, log focus − max):",
-              [(round(s, 3), round(float(v), 2)) for s, v in
-               zip(c["shift_m"], np.log(c["focus"]) - np.log(max(c["focus"])), strict=True)])
+        if c is not None:
+            print("  focus curve (shift m, log focus − max):",
+                  [(round(s, 3), round(float(v), 2)) for s, v in
+                   zip(c["shift_m"], np.log(c["focus"]) - np.log(max(c["focus"])),
+                       strict=True)])
         return
     rec = json.loads(ref.metadata["autofocus"])
     t_ref = float(ref.time.t0)
     print(f"  unshifted: t0 {float(m.time.t0):+.4f} → {t_ref:+.4f} m ({rec['evaluations']} "
-          f"evaluations, {time.perf_counter() - t:.1f} s, method {rec['method']}, converged "
-          f"{rec['converged']})")
+          f"evaluations, {time.perf_counter() - t:.1f} s, anchor {rec['anchor']}, method "
+          f"{rec['method']}, converged {rec['converged']})")
     c = rec["curve"]
-    print("  focus curve (shift m, log focus − max):",
-          [(round(s, 3), round(float(v), 2)) for s, v in
-           zip(c["shift_m"], np.log(c["focus"]) - np.log(max(c["focus"])), strict=True)])
+    if c is not None:
+        print("  focus curve (shift m, log focus − max):",
+              [(round(s, 3), round(float(v), 2)) for s, v in
+               zip(c["shift_m"], np.log(c["focus"]) - np.log(max(c["focus"])), strict=True)])
     ok = 0
     for s in SHIFTS:
         mm = m.with_data(m.data, nj.TimeAxis(float(m.time.t0) + s, w, m.time.n_bins))
@@ -115,7 +121,7 @@ def run(name, m, grid):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--captures", default="sim,bunny,su,toy")
+    ap.add_argument("--captures", default="sim,bunny,su,su-lct,toy")
     args = ap.parse_args()
     print(describe())
     for name in args.captures.split(","):

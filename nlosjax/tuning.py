@@ -32,7 +32,7 @@ from .solvers import implicit_solve, solve
 
 __all__ = ["scale_invariant_error", "hypergradient", "tune_wiener", "gcv_wiener",
            "choose_wiener_lambda", "calibrate_time_offset", "focus_measure", "warp_time",
-           "autofocus", "AutofocusError"]
+           "autofocus", "AutofocusError", "wall_time_shift", "offset_sensitivity"]
 
 
 def scale_invariant_error(x, gt):
@@ -240,12 +240,22 @@ def _fixed_lambda_plan(plan_fn, m, options, p):
 
 def autofocus(measurement: Measurement, grid: VolumeGrid | None = None, *, fit=("t0",),
               method: str | None = None, search: float = 0.1, n_grid: int = 21,
-              max_evaluations: int = 40, prominence: float = 0.05, **options) -> Measurement:
+              max_evaluations: int = 40, prominence: float = 0.05, anchor: str = "auto",
+              **options) -> Measurement:
     """Fit a global time offset (and a bin-width scale) that brings the reconstruction into
     focus, with no ground truth.
 
     The direct wall return is found and zeroed once (:func:`nlosjax.grids.find_wall_return`)
-    so the focus cannot follow the wall. The capture is planned once (``method``, ``grid``
+    so the focus cannot follow the wall. Where the capture holds that return (``anchor=
+    "auto"``, the default, or ``"wall"``), it fixes the offset by itself: the first bounce
+    arrives at each pair's direct path ``|l − s|``, so its peak's place on the declared axis
+    is the axis' error, to about half a bin, with no reconstruction (``evaluations`` 0;
+    ``fit=("t0", "scale")`` starts the focus search there). A time offset of a confocal scan
+    mostly moves the scene in depth: it changes the paths at the aperture's edge against
+    those at its centre by only ``δ·(1 − cos θ)`` (``θ`` the widest angle from the grid's
+    mid depth to the scan), a fraction of a bin for a few cm on the real captures
+    here, so the focus alone cannot fix it to a cm. Without a return (``"focus"``, or
+    ``"auto"`` on a gated capture), the capture is planned once (``method``, ``grid``
     and ``options`` as for :func:`nlosjax.plan`; the whole time axis kept, gram-wiener's GCV
     ``λ`` frozen at the capture's own value, which one apply before the search finds; the
     plan is then made again with it, its kernel from the cache) and every candidate axis is
@@ -283,6 +293,9 @@ def autofocus(measurement: Measurement, grid: VolumeGrid | None = None, *, fit=(
     prominence : float
         How far (natural log) the focus at the best offset must rise above the focus at both
         ends of the window; a flatter curve fixes no offset.
+    anchor : {"auto", "wall", "focus"}
+        What fixes ``t0``: the direct wall return where one is found (``"auto"``), the wall
+        return or an error (``"wall"``), the focus only (``"focus"``).
 
     Returns
     -------
@@ -290,16 +303,16 @@ def autofocus(measurement: Measurement, grid: VolumeGrid | None = None, *, fit=(
         ``measurement`` (its data unchanged, the wall return included) with its time axis
         corrected; ``metadata["autofocus"]`` (JSON) records the fit: the fitted values, the
         shift, the coarse search's focus curve, the evaluations (each gradient step one),
-        whether the refinement converged, the wall return found, gram-wiener's frozen λ.
+        whether the refinement converged, the wall return found, gram-wiener's frozen λ,
+        and ``anchor`` (``"wall return"`` or ``"focus"``).
 
     Raises
     ------
     AutofocusError
         The focus curve's maximum lies on the edge of the searched window, or stands less than
-        ``prominence`` above both its ends.
+        ``prominence`` above both its ends (the message says how far an offset of ``search``
+        moves the paths across the aperture); ``anchor="wall"`` and no return found.
     """
-    import json
-
     import optimistix as optx
 
     from .planning import plan as plan_fn
@@ -316,7 +329,22 @@ def autofocus(measurement: Measurement, grid: VolumeGrid | None = None, *, fit=(
     if not (isinstance(max_evaluations, int) and max_evaluations >= n_grid):
         raise ValueError(f"max_evaluations: expected an integer ≥ n_grid = {n_grid}, got "
                          f"{max_evaluations!r}")
+    if anchor not in _ANCHORS:
+        raise ValueError(f"anchor: expected one of {_ANCHORS}, got {anchor!r}")
     m, wall = without_wall_return(measurement, True)
+    wall_shift = None if anchor == "focus" else wall_time_shift(wall, m.time)
+    if anchor == "wall" and wall_shift is None:
+        raise AutofocusError(f"autofocus: anchor='wall' but the capture holds no direct wall "
+                             f"return ({wall.reason})", None)
+    if wall_shift is not None:
+        m = m.with_data(m.data, type(m.time)(float(m.time.t0) + wall_shift, m.time.bin_width,
+                                             m.time.n_bins))
+        if fit == ("t0",):
+            return _corrected(measurement, m.time, {
+                "fit": list(fit), "anchor": "wall return", "t0": float(m.time.t0),
+                "shift_m": wall_shift, "scale": 1.0, "method": None, "measure": None,
+                "lambda": None, "evaluations": 0, "converged": True,
+                "wall_return": wall.info(), "curve": None})
     data = jnp.asarray(m.data)
     if not jnp.issubdtype(data.dtype, jnp.floating):
         data = data.astype(jnp.float32)
@@ -340,21 +368,24 @@ def autofocus(measurement: Measurement, grid: VolumeGrid | None = None, *, fit=(
     values = np.array([float(curve_fn(jnp.asarray(k, data.dtype), data)) for k in ks])
     best = int(np.argmax(values))
     curve = {"shift_m": (ks * step).tolist(), "focus": values.tolist()}
+    spread = offset_sensitivity(m.scan, p.grid)
+    moved = (f"an offset of {search:g} m moves the paths at the aperture's edge against its "
+             f"centre by only {spread * search * 1e3:.3g} mm ({spread * search / w:.2g} bins) "
+             "and otherwise moves the scene in depth")
     if best in (0, n_grid - 1):
         raise AutofocusError(
             f"autofocus: the focus of {p.method} is largest at the edge of the search "
             f"({ks[best] * step:+.4g} m of ±{search:g} m of path): the capture does not fix "
-            "t0 within it (smooth or planar objects keep their focus under an offset); widen "
-            "search, or calibrate the offset another way (the wall return, a target of known "
-            "depth)", curve)
+            f"t0 within it ({moved}); widen search, or calibrate the offset another way (the "
+            "wall return, a target of known depth)", curve)
     rise = np.log(values[best]) - np.log(max(values[0], values[-1]))
     if not rise >= prominence:
         raise AutofocusError(
             f"autofocus: the focus of {p.method} is flat over ±{search:g} m of path (its "
             f"peak, {ks[best] * step:+.4g} m, stands {rise:.3g} above the window's ends, less "
-            f"than prominence={prominence:g}): the capture does not fix t0 within it (smooth "
-            "or planar objects keep their focus under an offset); calibrate the offset another "
-            "way (the wall return, a target of known depth)", curve)
+            f"than prominence={prominence:g}): the capture does not fix t0 within it "
+            f"({moved}); calibrate the offset another way (the wall return, a target of known "
+            "depth)", curve)
 
     def loss(params, d):
         return -jnp.log(focus(params, d))
@@ -377,10 +408,47 @@ def autofocus(measurement: Measurement, grid: VolumeGrid | None = None, *, fit=(
     shift = float(x[0] * step)
     scale = float(1.0 + x[1] * 0.01) if len(fit) == 2 else 1.0
     new_time = type(m.time)(float(t0) + shift, w * scale, m.time.n_bins)
-    record = {"fit": list(fit), "t0": float(t0) + shift, "shift_m": shift, "scale": scale,
-              "method": p.method, "measure": "nlosjax.tuning.focus_measure",
+    total = shift + (wall_shift or 0.0)
+    record = {"fit": list(fit), "anchor": "focus" if wall_shift is None else
+              "wall return, then focus", "t0": float(t0) + shift, "shift_m": total,
+              "scale": scale, "method": p.method, "measure": "nlosjax.tuning.focus_measure",
               "lambda": lam, "evaluations": n_grid + steps, "converged": converged,
               "wall_return": None if wall is None else wall.info(), "curve": curve}
+    return _corrected(measurement, new_time, record)
+
+
+_ANCHORS = ("auto", "wall", "focus")
+
+
+def _corrected(measurement, time, record):
+    import json
+
     from ._json import to_jsonable
-    return measurement.with_data(measurement.data, new_time,
+    return measurement.with_data(measurement.data, time,
                                  autofocus=json.dumps(to_jsonable(record)))
+
+
+def wall_time_shift(wall, time) -> float | None:
+    """The correction to ``t0`` (m of path) that the direct wall return gives, or ``None``
+    when none was found (``wall``: :func:`nlosjax.grids.find_wall_return`).
+
+    The first bounce arrives at each pair's direct path; the return's peak bin starts
+    ``wall.peak_m`` past it on the declared axis, so the axis' origin is off by the peak bin's
+    centre, ``peak_m + w/2`` (the peak lies within that bin: half a bin either way).
+    """
+    if wall is None or not wall.found:
+        return None
+    return -(float(wall.peak_m) + float(time.bin_width) / 2)
+
+
+def offset_sensitivity(scan, grid: VolumeGrid) -> float:
+    """``1 − cos θ``: how much a time offset ``δ`` of a scan changes the paths at its widest
+    angle ``θ`` (from the grid's centre to the farthest sensor point) against those straight
+    ahead, per metre of ``δ`` — after the depth shift that absorbs the rest. What a focus
+    measure can see of a wrong ``t0``."""
+    pts = np.asarray(scan.sensor_points, np.float64)
+    c = (np.asarray(grid.lo, np.float64) + np.asarray(grid.hi, np.float64)) / 2
+    d = pts - c[None, :]
+    z = np.abs(d[:, 2])
+    r = np.sqrt(np.sum(d[:, :2] ** 2, axis=1))
+    return float(np.max(1.0 - z / np.sqrt(z ** 2 + r ** 2)))

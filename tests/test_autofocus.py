@@ -121,3 +121,41 @@ def test_autofocus_with_the_scale_stays_on_the_true_axis(capture):
     assert abs(float(out.time.t0)) <= W
     assert float(out.time.bin_width) == pytest.approx(W, rel=0.02)
     assert json.loads(out.metadata["autofocus"])["fit"] == ["t0", "scale"]
+
+
+def _with_wall_return(m, height=1e3):
+    """The capture plus a confocal wall return at path 0 (bin 0 of the true axis) decaying
+    over three bins: it ends long before the targets (bin 60 on)."""
+    d = np.asarray(m.data, np.float64)
+    k = np.arange(d.shape[1])
+    wall = height * d.max() * np.exp(-k / 1.0)[None, :]
+    return m.with_data(jnp.asarray(d + wall, jnp.float32))
+
+
+@pytest.mark.parametrize("declared", [-0.05, 0.0, 0.03])
+def test_a_wall_return_fixes_the_offset_without_a_reconstruction(capture, declared):
+    m, grid = capture
+    off = _with_wall_return(m)
+    off = off.with_data(off.data, nj.TimeAxis(declared, W, m.time.n_bins))
+    out = tuning.autofocus(off, grid)
+    rec = json.loads(out.metadata["autofocus"])
+    # the return peaks in bin 0 of the true axis: its centre is half a bin past the truth
+    assert float(out.time.t0) == pytest.approx(-W / 2, abs=1e-6)
+    assert rec["anchor"] == "wall return" and rec["evaluations"] == 0
+    assert rec["shift_m"] == pytest.approx(-W / 2 - declared, abs=1e-6)
+    assert rec["wall_return"]["found"] and out.data is off.data
+
+
+def test_anchor_wall_needs_a_return_and_says_why(capture):
+    m, grid = capture
+    with pytest.raises(tuning.AutofocusError, match="no direct wall return"):
+        tuning.autofocus(m, grid, anchor="wall")
+    with pytest.raises(ValueError, match="anchor: expected"):
+        tuning.autofocus(m, grid, anchor="peak")
+
+
+def test_offset_sensitivity_is_one_minus_the_cosine_of_the_widest_angle():
+    # one sensor 0.3 m to the side of a grid centred 0.4 m deep: cos θ = 0.8
+    scan = nj.Scan.confocal(np.array([[0.3, 0.0, 0.0], [0.1, 0.0, 0.0]]))
+    grid = nj.VolumeGrid([-0.1, -0.1, 0.3], [0.1, 0.1, 0.5], (2, 2, 2))
+    assert tuning.offset_sensitivity(scan, grid) == pytest.approx(0.2, rel=1e-6)  # float32 points

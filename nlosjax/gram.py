@@ -15,6 +15,7 @@ Gram ``(A>0)ᵀA``, the paper's choice in its experiments).
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Complex, Float
@@ -349,6 +350,13 @@ class GramOperator(eqx.Module):
         f = self.fft_shape if shape is None else shape
         return jnp.pad(vol, [(0, f[i] - n[i]) for i in range(3)])
 
+    def _fenced_spectrum(self):
+        """``kernel_hat`` behind an optimization barrier: under a caller's jit that closes over
+        this operator the spectrum is a constant, and XLA constant-folded its ``|f̂|²`` and
+        ``max`` at compile time (a 64³ volume's Wiener solve: 8 s to compile instead of
+        0.3 s). The barrier costs nothing at run time."""
+        return jax.lax.optimization_barrier(self.kernel_hat)
+
     def scaled(self, c):
         """This operator times the scalar ``c`` (both spectra scaled)."""
         return eqx.tree_at(lambda g: (g.kernel_hat, g.apply_hat), self,
@@ -418,7 +426,7 @@ class GramOperator(eqx.Module):
         self._check(b, "b")
         check_wiener_lambda(lam)
         b_pad = self.extend(b, boundary, taper)
-        u_hat = wiener_filter(self.kernel_hat, lam) * jnp.fft.rfftn(b_pad)
+        u_hat = wiener_filter(self._fenced_spectrum(), lam) * jnp.fft.rfftn(b_pad)
         n = self.vol_shape
         u = jnp.fft.irfftn(u_hat, s=self.fft_shape)[:n[0], :n[1], :n[2]]
         w = self.weight[None, None, :]
@@ -434,7 +442,7 @@ class GramOperator(eqx.Module):
         self._check(v, "v")
         w = self.weight[None, None, :]
         inv_w = jnp.where(w > jnp.finfo(w.dtype).tiny, 1.0 / jnp.where(w > 0, w, 1.0), 0.0)
-        k2 = jnp.abs(self.kernel_hat) ** 2
+        k2 = jnp.abs(self._fenced_spectrum()) ** 2
         u = jnp.fft.irfftn(jnp.fft.rfftn(self._pad_origin(v * inv_w)) / (k2 + lam * jnp.max(k2)),
                            s=self.fft_shape)
         n = self.vol_shape
@@ -442,5 +450,5 @@ class GramOperator(eqx.Module):
 
     def lipschitz(self):
         """An upper bound on ``‖G‖²`` (max |f̂|² · max d²), for proximal-gradient steps."""
-        return jnp.max(jnp.abs(self.kernel_hat) ** 2) * jnp.max(self.weight) ** 2
+        return jnp.max(jnp.abs(self._fenced_spectrum()) ** 2) * jnp.max(self.weight) ** 2
 

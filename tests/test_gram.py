@@ -61,6 +61,18 @@ def test_the_cropped_convolution_runs_exactly_on_the_small_apply_grid(kshape):
                                atol=2 * FFT32 * np.abs(full).max())
 
 
+def test_a_jitted_closure_over_the_operator_fences_its_spectrum():
+    # a closed-over operator's spectrum is a constant: XLA folded |f̂|² and max at compile
+    # time (8 s for a 64³ Wiener solve) until the solves read it behind a barrier
+    G = gram.GramOperator(RNG.random((9, 7, 5)), (5, 4, 6))
+    b = jnp.asarray(RNG.random((5, 4, 6)))
+    for f in (lambda v: G.wiener(v, 1e-3), lambda v: G.precondition(v),
+              lambda v: G.lipschitz() * v):
+        jf = jax.jit(f)
+        assert "optimization_barrier" in jf.lower(b).as_text()
+        np.testing.assert_allclose(jf(b), f(b), rtol=1e-5, atol=1e-6 * float(jnp.abs(f(b)).max()))
+
+
 def test_the_papers_kernel_applies_on_a_third_of_the_circulant_grid():
     grid = nj.VolumeGrid([-0.5, -0.5, 0.3], [0.5, 0.5, 1.3], (64, 64, 64))
     G = gram.GramOperator(jnp.ones(gram.kernel_shape_for(grid), jnp.float32), grid.shape)

@@ -90,10 +90,9 @@ def _fft_shape(shape):
 
 
 def _apply_shape(shape):
-    from .gram import fast_len
+    from .gram import apply_shape_for
 
-    return tuple(fast_len(max(k, k // 2 + n, k + n - 1 - k // 2))
-                 for n, k in zip(shape, _kernel_shape(shape), strict=True))
+    return apply_shape_for(shape, _kernel_shape(shape))
 
 
 def _voxel_bp(p: _Problem, target: int, chunk: int, label="backprojection"):

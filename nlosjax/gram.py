@@ -26,7 +26,8 @@ from .operators import backproject_data, forward
 from .progress import progress
 
 __all__ = ["depth_power", "depth_weight", "kernel_shape_for", "psf", "psf_stack", "GramOperator",
-           "fast_len", "BOUNDARIES", "wiener_floor", "wiener_filter", "check_wiener_lambda"]
+           "fast_len", "apply_shape_for", "BOUNDARIES", "wiener_floor", "wiener_filter",
+           "check_wiener_lambda"]
 
 
 def depth_power(scan: Scan, falloff: bool) -> int:
@@ -71,6 +72,14 @@ def fast_len(n: int) -> int:
         if k == 1:
             return m
         m += 1
+
+
+def apply_shape_for(vol_shape, kernel_shape) -> tuple[int, int, int]:
+    """The smallest FFT-friendly periodic grid on which the volume's convolution with a kernel
+    (centre ``k // 2``), cropped to the volume, is exact: ``max(k, o + n, k + n − 1 − o)``
+    per axis (:class:`GramOperator`)."""
+    return tuple(fast_len(max(k, k // 2 + n, k + n - 1 - k // 2))
+                 for n, k in zip(vol_shape, kernel_shape, strict=True))
 
 
 def _snap(grid: VolumeGrid, point) -> np.ndarray:
@@ -306,9 +315,7 @@ class GramOperator(eqx.Module):
                              " (the convolution would wrap around)")
         self.fft_shape = fft_shape
         self.kernel_hat = jnp.fft.rfftn(kernel, s=fft_shape)
-        self.apply_shape = tuple(
-            fast_len(max(k, k // 2 + n, k + n - 1 - k // 2))
-            for n, k in zip(self.vol_shape, self.kernel_shape, strict=True))
+        self.apply_shape = apply_shape_for(self.vol_shape, self.kernel_shape)
         self.apply_hat = jnp.fft.rfftn(kernel, s=self.apply_shape)
         if weight is None:
             weight = jnp.ones(self.vol_shape[2], kernel.dtype)

@@ -253,8 +253,9 @@ def autofocus(measurement: Measurement, grid: VolumeGrid | None = None, *, fit=(
     ``fit=("t0", "scale")`` starts the focus search there). A time offset of a confocal scan
     mostly moves the scene in depth: it changes the paths at the aperture's edge against
     those at its centre by only ``δ·(1 − cos θ)`` (``θ`` the widest angle from the grid's
-    mid depth to the scan), a fraction of a bin for a few cm on the real captures
-    here, so the focus alone cannot fix it to a cm. Without a return (``"focus"``, or
+    mid depth to the scan, :func:`offset_sensitivity`): for 5 cm, 1.5 bins on SU as the LCT
+    code bins it and 0.4 bins on the toy, where the focus curves stay within 7 % over
+    ±10 cm, so the focus alone does not fix it to a cm there. Without a return (``"focus"``, or
     ``"auto"`` on a gated capture), the capture is planned once (``method``, ``grid``
     and ``options`` as for :func:`nlosjax.plan`; the whole time axis kept, gram-wiener's GCV
     ``λ`` frozen at the capture's own value, which one apply before the search finds; the

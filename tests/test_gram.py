@@ -56,6 +56,7 @@ def test_the_cropped_convolution_runs_exactly_on_the_small_apply_grid(kshape):
     assert check_adjoint(G, G.adjoint, n, n, n_trials=3) <= FFT32
     need = [max(k, k // 2 + m, k + m - 1 - k // 2) for m, k in zip(n, kshape, strict=True)]
     assert all(need[i] <= G.apply_shape[i] < 2 * need[i] for i in range(3))
+    assert G.apply_shape == gram.apply_shape_for(n, kshape)
     # the scaled operator scales both grids' spectra
     np.testing.assert_allclose(np.asarray(G.scaled(2.0)(jnp.asarray(x))), 2 * want, rtol=0,
                                atol=2 * FFT32 * np.abs(full).max())

@@ -49,7 +49,7 @@ def gcv_wiener(G: GramOperator, b, lams, *, bins: int | None = 4096):
 
 @eqx.filter_jit
 def _gcv_scores(G, b, lams, bins):
-    k2 = jnp.abs(G.kernel_hat) ** 2
+    k2 = jnp.abs(G.spectrum()) ** 2
     t = k2 / jnp.max(k2)
     bh2 = jnp.abs(jnp.fft.rfftn(G._embed(b))) ** 2
     # rfftn keeps half the last axis: interior frequencies count twice

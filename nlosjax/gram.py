@@ -357,11 +357,11 @@ class GramOperator(eqx.Module):
         f = self.fft_shape if shape is None else shape
         return jnp.pad(vol, [(0, f[i] - n[i]) for i in range(3)])
 
-    def _fenced_spectrum(self):
-        """``kernel_hat`` behind an optimization barrier: under a caller's jit that closes over
-        this operator the spectrum is a constant, and XLA constant-folded its ``|f̂|²`` and
-        ``max`` at compile time (a 64³ volume's Wiener solve: 8 s to compile instead of
-        0.3 s). The barrier costs nothing at run time."""
+    def spectrum(self):
+        """``kernel_hat`` behind an optimization barrier, for the Fourier solves: under a
+        caller's jit that closes over this operator the spectrum is a constant, and XLA
+        constant-folded its ``|f̂|²`` and ``max`` at compile time (a 64³ volume's Wiener
+        solve: 8 s to compile instead of 1 s). The barrier costs nothing at run time."""
         return jax.lax.optimization_barrier(self.kernel_hat)
 
     def scaled(self, c):
@@ -433,7 +433,7 @@ class GramOperator(eqx.Module):
         self._check(b, "b")
         check_wiener_lambda(lam)
         b_pad = self.extend(b, boundary, taper)
-        u_hat = wiener_filter(self._fenced_spectrum(), lam) * jnp.fft.rfftn(b_pad)
+        u_hat = wiener_filter(self.spectrum(), lam) * jnp.fft.rfftn(b_pad)
         n = self.vol_shape
         u = jnp.fft.irfftn(u_hat, s=self.fft_shape)[:n[0], :n[1], :n[2]]
         w = self.weight[None, None, :]
@@ -449,7 +449,7 @@ class GramOperator(eqx.Module):
         self._check(v, "v")
         w = self.weight[None, None, :]
         inv_w = jnp.where(w > jnp.finfo(w.dtype).tiny, 1.0 / jnp.where(w > 0, w, 1.0), 0.0)
-        k2 = jnp.abs(self._fenced_spectrum()) ** 2
+        k2 = jnp.abs(self.spectrum()) ** 2
         u = jnp.fft.irfftn(jnp.fft.rfftn(self._pad_origin(v * inv_w)) / (k2 + lam * jnp.max(k2)),
                            s=self.fft_shape)
         n = self.vol_shape
@@ -457,5 +457,5 @@ class GramOperator(eqx.Module):
 
     def lipschitz(self):
         """An upper bound on ``‖G‖²`` (max |f̂|² · max d²), for proximal-gradient steps."""
-        return jnp.max(jnp.abs(self._fenced_spectrum()) ** 2) * jnp.max(self.weight) ** 2
+        return jnp.max(jnp.abs(self.spectrum()) ** 2) * jnp.max(self.weight) ** 2
 

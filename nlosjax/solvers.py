@@ -238,9 +238,10 @@ class ADMM(eqx.Module):
         if not isinstance(G, GramOperator):
             raise ValueError("ADMM: problem.op must be a nlosjax.gram.GramOperator (its x-update "
                              "is solved in the Fourier domain); use FISTA for other operators")
-        kmax = jnp.max(jnp.abs(G.kernel_hat))
+        spec = G.spectrum()
+        kmax = jnp.max(jnp.abs(spec))
         kmax = jnp.where(kmax > 0, kmax, 1.0)
-        K = G.kernel_hat / kmax  # scaled problem: b/kmax, same minimiser in u
+        K = spec / kmax  # scaled problem: b/kmax, same minimiser in u
         f, n = G.fft_shape, G.vol_shape
         dtd = laplacian_symbol(f, problem.b.dtype)
         support, inner = volume_masks(f, n)  # TV's free differences: as priors.TV (Neumann)

@@ -98,15 +98,16 @@ class WienerPriorProblem(eqx.Module):
         f, n = G.fft_shape, G.vol_shape
         dtype = G.kernel_hat.real.dtype
         lam = jnp.maximum(jnp.asarray(lam, dtype), wiener_floor(dtype))
-        kmax = jnp.max(jnp.abs(G.kernel_hat))
+        spec = G.spectrum()
+        kmax = jnp.max(jnp.abs(spec))
         kmax = jnp.where(kmax > 0, kmax, 1.0)
         bh = jnp.fft.rfftn(G.extend(b.astype(dtype), boundary, taper))
         # the Wiener solution fixes the units: its peak on the volume is 1
-        u = jnp.fft.irfftn(wiener_filter(G.kernel_hat, lam) * bh, s=f)
+        u = jnp.fft.irfftn(wiener_filter(spec, lam) * bh, s=f)
         peak = jnp.max(u[:n[0], :n[1], :n[2]])
         peak = jnp.where(peak > 0, peak, jnp.max(jnp.abs(u)))
         peak = jnp.where(peak > 0, peak, 1.0)
-        return cls(kernel_hat=G.kernel_hat / kmax, b_hat=bh / (kmax * peak), lam=lam,
+        return cls(kernel_hat=spec / kmax, b_hat=bh / (kmax * peak), lam=lam,
                    weight=G.weight, scale=peak, prior=prior, vol_shape=tuple(n),
                    fft_shape=tuple(f))
 

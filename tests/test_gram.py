@@ -67,8 +67,10 @@ def test_a_jitted_closure_over_the_operator_fences_its_spectrum():
     # time (8 s for a 64³ Wiener solve) until the solves read it behind a barrier
     G = gram.GramOperator(RNG.random((9, 7, 5)), (5, 4, 6))
     b = jnp.asarray(RNG.random((5, 4, 6)))
+    from nlosjax.gcv import gcv_wiener
+
     for f in (lambda v: G.wiener(v, 1e-3), lambda v: G.precondition(v),
-              lambda v: G.lipschitz() * v):
+              lambda v: G.lipschitz() * v, lambda v: gcv_wiener(G, v, jnp.asarray([1e-3, 1e-1]))):
         jf = jax.jit(f)
         assert "optimization_barrier" in jf.lower(b).as_text()
         np.testing.assert_allclose(jf(b), f(b), rtol=1e-5, atol=1e-6 * float(jnp.abs(f(b)).max()))

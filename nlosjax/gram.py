@@ -279,7 +279,8 @@ class GramOperator(eqx.Module):
     when the grid is ``max(k, o + n, k + n − 1 − o)`` long — ``2n − 1`` for the paper's lateral
     kernel of ``2n − 1`` instead of ``3n − 2``. :meth:`__call__` and :meth:`adjoint` (its exact
     transpose) run there: 3× fewer FFT points for a 64³ volume (128×128×96 against
-    192×192×128), so each step of an iterative solve costs a third.
+    192×192×128); ``GᵀGρ`` took 0.047 s there against 0.131 s on ``fft_shape`` (2 cores,
+    ``benchmarks/bench_gram_cg.py``).
 
     Attributes
     ----------

@@ -84,3 +84,16 @@ def test_typed_marker_license_and_version():
     assert (PKG / "py.typed").is_file()
     assert (ROOT / "LICENSE").read_text().startswith("MIT License")
     assert md.version("nlosjax") == nlosjax.__version__
+
+
+def test_public_submodules_load_on_first_access():
+    # `import nlosjax as nj; nj.kernels.sampled_kernel` works in a fresh process, as
+    # SciPy's submodules do; a JAX-free edge stays JAX-free; unknown names still raise
+    import subprocess
+
+    code = ("import sys, nlosjax as nj; nj.device; assert 'jax' not in sys.modules; "
+            "assert callable(nj.kernels.sampled_kernel) and callable(nj.tuning.autofocus); "
+            "assert 'kernels' in dir(nj)\n"
+            "try:\n    nj.no_such_module\nexcept AttributeError:\n    pass\n"
+            "else:\n    raise SystemExit('no AttributeError')")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

@@ -74,6 +74,14 @@ def load(name, quick):
     return m, nj.VolumeGrid(pg.lo, pg.hi, (n, n, nz))
 
 
+def _print_curve(c):
+    """The coarse search's focus curve, if one was measured (the wall return needs none)."""
+    if c is not None:
+        print("  focus curve (shift m, log focus − max):",
+              [(round(s, 3), round(float(v), 2)) for s, v in
+               zip(c["shift_m"], np.log(c["focus"]) - np.log(max(c["focus"])), strict=True)])
+
+
 def run(name, m, grid):
     m = m.with_data(jnp.asarray(m.data, jnp.float32))
     w = float(m.time.bin_width)
@@ -82,24 +90,15 @@ def run(name, m, grid):
     try:
         ref = tuning.autofocus(m, grid)
     except tuning.AutofocusError as e:
-        c = e.curve
         print(f"  unshifted: {e}")
-        if c is not None:
-            print("  focus curve (shift m, log focus − max):",
-                  [(round(s, 3), round(float(v), 2)) for s, v in
-                   zip(c["shift_m"], np.log(c["focus"]) - np.log(max(c["focus"])),
-                       strict=True)])
+        _print_curve(e.curve)
         return
     rec = json.loads(ref.metadata["autofocus"])
     t_ref = float(ref.time.t0)
     print(f"  unshifted: t0 {float(m.time.t0):+.4f} → {t_ref:+.4f} m ({rec['evaluations']} "
           f"evaluations, {time.perf_counter() - t:.1f} s, anchor {rec['anchor']}, method "
           f"{rec['method']}, converged {rec['converged']})")
-    c = rec["curve"]
-    if c is not None:
-        print("  focus curve (shift m, log focus − max):",
-              [(round(s, 3), round(float(v), 2)) for s, v in
-               zip(c["shift_m"], np.log(c["focus"]) - np.log(max(c["focus"])), strict=True)])
+    _print_curve(rec["curve"])
     ok = 0
     for s in SHIFTS:
         mm = m.with_data(m.data, nj.TimeAxis(float(m.time.t0) + s, w, m.time.n_bins))

@@ -238,11 +238,11 @@ class _Model:
         fs = _fft_shape(p.grid.shape)
         F = p.volume(fs)
         ks = _kernel_shape(p.grid.shape)
+        ap = _apply_shape(p.grid.shape)
         name, n_fft, n_vol = _GRAM_SOLVE[self.method]
         solve = [_Array(f"padded FFT grid {fs} x {n_fft} ({name})", n_fft * F, "fft"),
                  _Array(f"kernel spectrum on the padded grid {fs}", F, "fft"),
-                 _Array(f"kernel spectrum on the apply grid {_apply_shape(p.grid.shape)}",
-                        p.volume(_apply_shape(p.grid.shape)), "fft"),
+                 _Array(f"kernel spectrum on the apply grid {ap}", p.volume(ap), "fft"),
                  _Array(f"kernel {ks}", p.volume(ks), "volume"),
                  _Array(f"backprojection and {n_vol} iterate/work volumes",
                         (1 + n_vol) * p.volume(), "volume")]

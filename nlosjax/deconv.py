@@ -300,13 +300,26 @@ def gram_stages(meas, grid, opts: GramOptions, timer, operators: Operators = SIN
 @dataclasses.dataclass(frozen=True, eq=False)
 class GramCGOptions(GramOptions):
     """Options of ``gram-cg``: :class:`GramOptions`, the solve's ``rtol``, ``max_steps`` and
-    ``solver`` (``"lsmr"``, ``"cg"``), and its start (``warm_start="wiener"``: the Wiener
-    solution at ``snr``'s ``λ``)."""
+    ``solver`` (``"lsmr"``, ``"cg"``), and its start (``warm_start="wiener"``, the default:
+    the Wiener solution at ``snr``'s ``λ``; ``None``: zero).
 
-    rtol: float = 1e-4
+    ``rtol`` is LSMR's backward error (Paige & Saunders): the solve stops once ``ρ`` is the
+    exact least-squares solution for an operator within ``rtol·‖G‖`` of ``G``. The default
+    ``1e-2`` stays well under the Gram model's own error (``1 −`` the kernel's energy
+    fraction: 8–19 % on the simulations of ``benchmarks/bench_priors.py``).
+
+    Why these defaults (measured on 2 cores, benchmarks/bench_gram_cg.py and the real
+    captures of ``benchmarks/readme_figures.py``): from zero, LSMR's first iterates are
+    blurrier than the backprojection (``Gᵀb``); at ``rtol=1e-2`` it stops there after 13–14
+    steps, blurrier than bp on data_s_u and the toy, and at ``1e-4`` it does not converge in
+    50 steps. From the Wiener solution it converges in 3–5 steps to a volume as sharp as
+    ``gram-wiener``'s, on the exact (cropped, not circulant) operator.
+    """
+
+    rtol: float = 1e-2
     max_steps: int = 50
     solver: Literal["lsmr", "cg"] = "lsmr"
-    warm_start: Literal["wiener"] | None = None
+    warm_start: Literal["wiener"] | None = "wiener"
     snr: ExtendedFloat | Literal["gcv"] = "gcv"
 
 

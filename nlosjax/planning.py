@@ -682,8 +682,11 @@ def _plan_gram_cg(kind, bcfg, meas, grid, opts, arrays, info):
     rtol = check_cg_options(opts["rtol"], opts["solver"], opts["warm_start"])
     G = _plan_kernel(meas, grid, opts, arrays, info)
     warm = _warm_start_rule(G, opts, arrays)
-    info["solver"] = (f"{opts['solver']} on the Gram operator (its exact adjoint), rtol {rtol}, "
-                      f"at most {int(opts['max_steps'])} steps; gradients through the solution")
+    start = {None: "zero", "gcv": "the Wiener solution (λ by GCV)",
+             "fixed": "the Wiener solution (λ = 1/snr)"}[warm]
+    info["solver"] = (f"{opts['solver']} on the Gram operator (its exact adjoint), from {start}, "
+                      f"rtol {rtol} (its backward error, under the kernel's own error), at most "
+                      f"{int(opts['max_steps'])} steps; gradients through the solution")
     return (kind, bcfg, rtol, int(opts["max_steps"]), opts["solver"], warm)
 
 

@@ -42,6 +42,10 @@ def _capture(points, dtype=np.float32, time=TIME, noise=1e-3):
 
 
 def _opts(method):
+    if method == "gram-cg":
+        # a fixed iteration count: stopped at its default rtol 1e-2 (a few steps), two float32
+        # fusion orders may stop one step apart, 0.3 % of the peak apart here
+        return {**ANALYTIC, "rtol": 1e-7, "max_steps": 30}
     return ANALYTIC if method.startswith("gram") else {}
 
 

@@ -17,7 +17,10 @@ FAST = {
     "bp": {},
     "fbp": {},
     "gram-wiener": {},
-    "gram-cg": {"max_steps": 20},
+    # the scaling test compares two solves: LSMR from zero stopped early (rtol 1e-2: 7 steps
+    # here) moved by 0.7 % of its peak under a 1e-6 change of b in float32 on this 6×6×5
+    # problem, so the comparison runs a fixed 20 steps
+    "gram-cg": {"max_steps": 20, "rtol": 1e-6},
     "gram-fista": {"max_steps": 20, "l1": 1e-3},
     "gram-admm": {"max_steps": 30, "l1": 1e-3},
 }

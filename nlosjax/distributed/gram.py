@@ -85,6 +85,8 @@ class ShardedGram(GramOperator):
             k_hat, fs = jnp.fft.rfftn(kernel, s=new), new
         self.fft_shape = fs
         self.kernel_hat = jax.device_put(k_hat, NamedSharding(mesh, F.SPECTRAL(axis)))
+        # the distributed transforms run on the circulant grid, whose x and y divide the mesh
+        self.apply_shape, self.apply_hat = fs, self.kernel_hat
         self.weight = gram.weight
 
     # -- distributed transforms ----------------------------------------------------------------
@@ -97,6 +99,18 @@ class ShardedGram(GramOperator):
     def _conv(self, vol_padded_at_origin, conj=False):
         k = jnp.conj(self.kernel_hat) if conj else self.kernel_hat
         return self._irfftn(self._rfftn(vol_padded_at_origin) * k)
+
+    def __call__(self, rho):
+        """As :meth:`GramOperator.__call__`, on the distributed FFT of ``fft_shape``."""
+        self._check(rho, "rho")
+        return self._crop(self._conv(self._pad_origin(rho * self.weight[None, None, :])))
+
+    def adjoint(self, y):
+        """As :meth:`GramOperator.adjoint` (its exact transpose), on the distributed FFT."""
+        self._check(y, "y")
+        n = self.vol_shape
+        full = self._conv(self._embed(y), conj=True)
+        return full[:n[0], :n[1], :n[2]] * self.weight[None, None, :]
 
     def wiener(self, b, lam, boundary: str = "zero", taper: float = 0.5):
         """As :meth:`GramOperator.wiener` (same ``boundary``/``taper``, same ``λ`` floor), on

@@ -60,6 +60,9 @@ class TimeAxis(eqx.Module):
             raise ValueError(
                 f"TimeAxis.crop: expected 0 <= start < stop <= {self.n_bins}, got {start}, {stop}"
             )
+        t0, w = V.values(self.t0), V.values(self.bin_width)
+        if t0 is not None and w is not None:  # host arithmetic: no eager op to compile
+            return TimeAxis(t0 + np.asarray(start, t0.dtype) * w, self.bin_width, stop - start)
         return TimeAxis(self.t0 + start * self.bin_width, self.bin_width, stop - start)
 
 
@@ -81,6 +84,10 @@ def _check_normals(normals, n: int, name: str):
                 f"{name}: every wall normal must point into the hidden scene (positive z "
                 "component); the wall is in z = 0 with the scene at z > 0"
             )
+        sharding = getattr(arr, "sharding", None)
+        if sharding is None or len(sharding.device_set) == 1:
+            # on the host (no eager op to compile); sharded normals keep their sharding
+            return jnp.asarray(v / np.linalg.norm(v, axis=-1, keepdims=True))
     return arr / jnp.linalg.norm(arr, axis=-1, keepdims=True)
 
 
@@ -304,13 +311,30 @@ class VolumeGrid(eqx.Module):
     def n_voxels(self) -> int:
         return int(np.prod(self.shape))
 
+    # Concrete corners are computed on the host: each eager jnp op compiles a program of its
+    # own on first use, and these small ones cost 0.3 s of a fresh process's first plan.
+    def _host(self):
+        lo, hi = V.values(self.lo), V.values(self.hi)
+        return None if lo is None or hi is None else (lo, hi)
+
     @property
     def voxel_size(self) -> Float[Array, 3]:
+        host = self._host()
+        if host is not None:
+            lo, hi = host
+            return jnp.asarray((hi - lo) / np.asarray(self.shape, lo.dtype))
         return (self.hi - self.lo) / jnp.asarray(self.shape, dtype=self.lo.dtype)
 
     def axes(self, dtype=None):
         """Voxel-centre coordinates along x, y, z: three 1-D arrays (m)."""
         dtype = dtype or self.lo.dtype
+        host = self._host()
+        if host is not None:
+            lo, hi = host
+            dt = np.dtype(dtype)
+            size = ((hi - lo) / np.asarray(self.shape, lo.dtype)).astype(dt)
+            return tuple(jnp.asarray(lo.astype(dt)[a] + (np.arange(n, dtype=dt) + 0.5) * size[a])
+                         for a, n in enumerate(self.shape))
         lo, size = self.lo.astype(dtype), self.voxel_size.astype(dtype)
         return tuple(lo[a] + (jnp.arange(n, dtype=dtype) + 0.5) * size[a]
                      for a, n in enumerate(self.shape))

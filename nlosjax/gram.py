@@ -51,7 +51,10 @@ def depth_power(scan: Scan, falloff: bool) -> int:
 def depth_weight(grid: VolumeGrid, power: int, dtype=None) -> Float[Array, " n_z"]:
     """``z⁻ᵖ`` at the voxel-centre depths of ``grid`` (m⁻ᵖ); ones for ``power = 0``."""
     zs = grid.axes(dtype)[2]
-    return jnp.ones_like(zs) if power == 0 else zs ** (-power)
+    if power == 0:
+        return jnp.ones_like(zs)
+    z = V.values(zs)
+    return zs ** (-power) if z is None else jnp.asarray(z ** np.asarray(-power, z.dtype))
 
 
 def kernel_shape_for(grid: VolumeGrid) -> tuple[int, int, int]:
@@ -198,11 +201,15 @@ def psf_stack(scan: Scan, time: TimeAxis, grid: VolumeGrid, points, *, falloff: 
         vals = jnp.stack([_voxel_window(scan, time, datas[j], los[j], ks, h, valid[j],
                                         falloff=falloff, interp=interp, pair_chunk=pair_chunk,
                                         dtype=dtype) for j in it])
-    out = jnp.where(jnp.asarray(valid)[:, None, None, :], vals.astype(dtype), 0.0)
-    if normalize:
-        q = depth_power(scan, falloff) if power is None else power
-        out = out * jnp.asarray(centres[:, 2] ** q, dtype)[:, None, None, None]
-    return out
+    q = (depth_power(scan, falloff) if power is None else power) if normalize else 0
+    return _finish_psfs(vals.astype(dtype), jnp.asarray(valid),
+                        jnp.asarray(centres[:, 2] ** q, dtype))
+
+
+@jax.jit
+def _finish_psfs(vals, valid, scale):
+    # one program, not three eager ops that each compile on first use
+    return jnp.where(valid[:, None, None, :], vals, 0.0) * scale[:, None, None, None]
 
 
 def _voxel_window(scan, time, data, lo, ks, h, valid, *, falloff, interp, pair_chunk, dtype):

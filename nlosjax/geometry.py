@@ -313,27 +313,27 @@ class VolumeGrid(eqx.Module):
 
     # Concrete corners are computed on the host: each eager jnp op compiles a program of its
     # own on first use, and these small ones cost 0.3 s of a fresh process's first plan.
-    def _host(self):
+    def _host_lo_size(self):
+        """``(lo, voxel size)`` as numpy arrays when the corners are concrete, else ``None``."""
         lo, hi = V.values(self.lo), V.values(self.hi)
-        return None if lo is None or hi is None else (lo, hi)
+        return None if lo is None or hi is None else (lo, (hi - lo) / np.asarray(self.shape,
+                                                                                 lo.dtype))
 
     @property
     def voxel_size(self) -> Float[Array, 3]:
-        host = self._host()
+        host = self._host_lo_size()
         if host is not None:
-            lo, hi = host
-            return jnp.asarray((hi - lo) / np.asarray(self.shape, lo.dtype))
+            return jnp.asarray(host[1])
         return (self.hi - self.lo) / jnp.asarray(self.shape, dtype=self.lo.dtype)
 
     def axes(self, dtype=None):
         """Voxel-centre coordinates along x, y, z: three 1-D arrays (m)."""
         dtype = dtype or self.lo.dtype
-        host = self._host()
+        host = self._host_lo_size()
         if host is not None:
-            lo, hi = host
             dt = np.dtype(dtype)
-            size = ((hi - lo) / np.asarray(self.shape, lo.dtype)).astype(dt)
-            return tuple(jnp.asarray(lo.astype(dt)[a] + (np.arange(n, dtype=dt) + 0.5) * size[a])
+            lo, size = (a.astype(dt) for a in host)
+            return tuple(jnp.asarray(lo[a] + (np.arange(n, dtype=dt) + 0.5) * size[a])
                          for a, n in enumerate(self.shape))
         lo, size = self.lo.astype(dtype), self.voxel_size.astype(dtype)
         return tuple(lo[a] + (jnp.arange(n, dtype=dtype) + 0.5) * size[a]

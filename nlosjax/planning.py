@@ -684,8 +684,11 @@ def _plan_gram_cg(kind, bcfg, meas, grid, opts, arrays, info):
     warm = _warm_start_rule(G, opts, arrays)
     start = {None: "zero", "gcv": "the Wiener solution (λ by GCV)",
              "fixed": "the Wiener solution (λ = 1/snr)"}[warm]
+    ke = info.get("kernel_error")
+    vs = "" if ke is None else (f", {'under' if rtol < ke else 'not under'} the kernel's "
+                                f"error {ke:.3g}")
     info["solver"] = (f"{opts['solver']} on the Gram operator (its exact adjoint), from {start}, "
-                      f"rtol {rtol} (its backward error, under the kernel's own error), at most "
+                      f"rtol {rtol} (LSMR's backward error{vs}), at most "
                       f"{int(opts['max_steps'])} steps; gradients through the solution")
     return (kind, bcfg, rtol, int(opts["max_steps"]), opts["solver"], warm)
 

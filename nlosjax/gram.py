@@ -14,6 +14,8 @@ Gram ``(A>0)ᵀA``, the paper's choice in its experiments).
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -274,6 +276,12 @@ def _taper_window(f: int, o: int, n: int, width: float) -> np.ndarray:
     return np.where(inside, 1.0, ramp)
 
 
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _spectra(kernel, fft_shape, apply_shape):
+    # the kernel's two spectra in one program (two eager rfftn compiled one each)
+    return jnp.fft.rfftn(kernel, s=fft_shape), jnp.fft.rfftn(kernel, s=apply_shape)
+
+
 class GramOperator(eqx.Module):
     """``G ρ = f ∗ (d(z)·ρ)``: linear 3-D convolution on the volume, via cached ``rfftn``.
 
@@ -323,9 +331,8 @@ class GramOperator(eqx.Module):
             raise ValueError(f"fft_shape: {fft_shape} is smaller than volume + kernel − 1 = {need}"
                              " (the convolution would wrap around)")
         self.fft_shape = fft_shape
-        self.kernel_hat = jnp.fft.rfftn(kernel, s=fft_shape)
         self.apply_shape = apply_shape_for(self.vol_shape, self.kernel_shape)
-        self.apply_hat = jnp.fft.rfftn(kernel, s=self.apply_shape)
+        self.kernel_hat, self.apply_hat = _spectra(kernel, fft_shape, self.apply_shape)
         if weight is None:
             weight = jnp.ones(self.vol_shape[2], kernel.dtype)
         weight = V.as_float_array(weight, "weight")

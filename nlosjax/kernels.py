@@ -255,9 +255,13 @@ def rank1(stack):
     the mean coefficient is 1 and its sum is positive.
     """
     M = jnp.reshape(stack, (stack.shape[0], -1))
-    C = M @ M.T
-    evals, evecs = jnp.linalg.eigh(C)
-    u = evecs[:, -1]
+    evals, evecs = jnp.linalg.eigh(M @ M.T)
+    kernel, coef, energy = _rank1_from_eigh(M, evals, evecs[:, -1])
+    return kernel.reshape(stack.shape[1:]), coef, energy
+
+
+def _rank1_from_eigh(M, evals, u):
+    """:func:`rank1` from the eigenvalues of ``M Mᵀ`` (ascending) and its top eigenvector."""
     s1 = jnp.sqrt(jnp.maximum(evals[-1], 0.0))
     v = (u @ M) / jnp.where(s1 > 0, s1, 1.0)
     coef = u * s1
@@ -265,7 +269,7 @@ def rank1(stack):
     kernel = v * scale
     energy = evals[-1] / jnp.maximum(jnp.sum(jnp.maximum(evals, 0.0)), jnp.finfo(M.dtype).tiny)
     sign = jnp.where(jnp.sum(kernel) < 0, -1.0, 1.0)
-    return (kernel * sign).reshape(stack.shape[1:]), coef / jnp.where(scale == 0, 1, scale), energy
+    return kernel * sign, coef / jnp.where(scale == 0, 1, scale), energy
 
 
 def _mirror_sources(how, shape) -> tuple[np.ndarray, np.ndarray]:
@@ -286,21 +290,32 @@ def _mirror_sources(how, shape) -> tuple[np.ndarray, np.ndarray]:
 
 
 @jax.jit
-def _gathered_rank1(computed, rows, src):
-    """:func:`rank1` of the PSFs ``computed[rows]`` read at the lateral cells ``src`` (their
-    mirror images), as one compiled program whose shape depends on the array shapes only."""
+def _gathered_gram(computed, rows, src):
+    """The PSFs ``computed[rows]`` read at the lateral cells ``src`` (their mirror images) as
+    rows ``M``, and their Gram ``M Mᵀ``: one compiled program whose shape depends on the array
+    shapes only."""
     n, kx, ky, kz = computed.shape
-    flat = computed.reshape(n, kx * ky, kz)
-    return rank1(flat[rows[:, None], src].reshape(rows.shape[0], kx, ky, kz))
+    M = computed.reshape(n, kx * ky, kz)[rows[:, None], src].reshape(rows.shape[0], -1)
+    return M, M @ M.T
+
+
+_finish_rank1 = jax.jit(_rank1_from_eigh)
 
 
 def _mirrored_rank1(computed, how):
     """:func:`rank1` of the computed PSFs and their mirror images (``how``: one
     ``(psf, transpose, flip_x, flip_y)`` per sample point). One gather reads every mirror
     image, so the compiled program does not grow with the orbits (the 27 flips and transposes
-    as one program each took 1.3 s of a 64² scan's first calibration into 64³ to compile)."""
+    as one program each took 1.3 s of a 64² scan's first calibration into 64³ to compile).
+    The (n, n) eigenproblem is solved on the host, in float64: XLA's ``eigh`` took 0.2–0.3 s
+    of a fresh process's calibration to compile."""
     rows, src = _mirror_sources(how, computed.shape[1:3])
-    return _gathered_rank1(computed, jnp.asarray(rows), jnp.asarray(src))
+    M, C = _gathered_gram(computed, jnp.asarray(rows), jnp.asarray(src))
+    evals, evecs = np.linalg.eigh(np.asarray(C, np.float64))
+    dt = np.dtype(M.dtype)  # cast on the host: an eager device cast compiles a program
+    kernel, coef, energy = _finish_rank1(M, jnp.asarray(evals.astype(dt)),
+                                         jnp.asarray(evecs[:, -1].astype(dt)))
+    return kernel.reshape(computed.shape[1:]), coef, energy
 
 
 def _windows_name(windows) -> str:

@@ -546,18 +546,26 @@ def _build(xs, ys, z_w, t0, w, n_t, grid, falloff, interp, cosines, oversample, 
     # exponential was 70 % of a kernel PSF's host time (SU, 64³: 1.8 of 2.6 s)
     real = np.float32 if dt == jnp.float32 else np.float64
 
-    def chirp(d2):  # (F, ...) exp(2πi k d2 / T)
-        ph = np.mod(np.multiply.outer(k, d2 / T), 1.0)
-        ang = (2 * np.pi * ph).astype(real)
-        return np.cos(ang) + 1j * np.sin(ang)
+    def chirp(d2, keep=None):  # (F, ...) cos and sin of 2π k d2 / T, zero where not kept
+        # in place and real: the complex temporaries took half of a union plan's 0.5 s of
+        # host time (the same values)
+        ph = np.multiply.outer(k, d2 / T)
+        np.mod(ph, 1.0, out=ph)
+        ph *= 2 * np.pi
+        ang = ph.astype(real)
+        c, s = np.cos(ang), np.sin(ang)
+        if keep is not None:
+            c *= keep
+            s *= keep
+        return c, s
 
     steps = ((1, 1), (1, 1))
     if lateral == "matmul":
-        cx = chirp(dx2) * keep_x[None]
-        cy = np.swapaxes(chirp(dy2) * keep_y[None], 1, 2)  # (F, n_sy, n_vy)
-        lat_x = tuple(jnp.asarray(a, dt) for a in (cx.real, cx.imag, cx.real + cx.imag))
-        lat_y = tuple(jnp.asarray(a, dt) for a in (cy.real, cy.imag, cy.real + cy.imag))
-        mem = (cx.size + cy.size) * 3 * dt.itemsize
+        cxr, cxi = chirp(dx2, keep_x[None])
+        cyr, cyi = (np.swapaxes(a, 1, 2) for a in chirp(dy2, keep_y[None]))  # (F, n_sy, n_vy)
+        lat_x = tuple(jnp.asarray(a, dt) for a in (cxr, cxi, cxr + cxi))
+        lat_y = tuple(jnp.asarray(a, dt) for a in (cyr, cyi, cyr + cyi))
+        mem = (cxr.size + cyr.size) * 3 * dt.itemsize
     else:
         axes, lat = fl
         hats = []
@@ -565,7 +573,8 @@ def _build(xs, ys, z_w, t0, w, n_t, grid, falloff, interp, cosines, oversample, 
             n_vox_pos = (grid.shape[a] - 1) * lv + 1
             P = fast_len(n_vox_pos + (lat.shape[a] - 1) * ls)
             lag2 = lag_values(P, n_vox_pos, h, off) ** 2
-            hats.append(np.fft.fft(chirp(lag2) * (lag2 < reach2)[None], axis=1))
+            c, s_ = chirp(lag2, (lag2 < reach2)[None])
+            hats.append(np.fft.fft(c + 1j * s_, axis=1))
         lat_x = tuple(jnp.asarray(a, dt) for a in (hats[0].real, hats[0].imag))
         lat_y = tuple(jnp.asarray(a, dt) for a in (hats[1].real, hats[1].imag))
         steps = ((axes[0][1], axes[0][2]), (axes[1][1], axes[1][2]))

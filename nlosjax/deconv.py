@@ -312,7 +312,8 @@ class GramCGOptions(GramOptions):
     captures of ``benchmarks/readme_figures.py``): from zero, LSMR's first iterates are
     blurrier than the backprojection (``Gᵀb``); at ``rtol=1e-2`` it stops there after 13–14
     steps, blurrier than bp on data_s_u and the toy, and at ``1e-4`` it does not converge in
-    50 steps. From the Wiener solution it converges in 3–5 steps to a volume as sharp as
+    50 steps. From the Wiener solution it converges in 2–5 steps (2 on the 64² bare-point
+    scan, 3 on the real captures, 3–5 on the simulations) to a volume as sharp as
     ``gram-wiener``'s, on the exact (cropped, not circulant) operator.
     """
 

@@ -356,16 +356,14 @@ class GramOperator(eqx.Module):
         o, n = self._offset, self.vol_shape
         return full[o[0]:o[0] + n[0], o[1]:o[1] + n[1], o[2]:o[2] + n[2]]
 
-    def _embed(self, vol, shape=None):
-        """Adjoint of :meth:`_crop`: ``vol`` placed at the crop offset of a zero padded array
-        (``shape``: ``fft_shape`` unless given)."""
-        o, n = self._offset, self.vol_shape
-        f = self.fft_shape if shape is None else shape
+    def _embed(self, vol):
+        """Adjoint of :meth:`_crop`: ``vol`` placed at the crop offset of a zero padded
+        ``fft_shape`` array."""
+        o, n, f = self._offset, self.vol_shape, self.fft_shape
         return jnp.pad(vol, [(o[i], f[i] - o[i] - n[i]) for i in range(3)])
 
-    def _pad_origin(self, vol, shape=None):
-        n = self.vol_shape
-        f = self.fft_shape if shape is None else shape
+    def _pad_origin(self, vol):
+        n, f = self.vol_shape, self.fft_shape
         return jnp.pad(vol, [(0, f[i] - n[i]) for i in range(3)])
 
     def spectrum(self):

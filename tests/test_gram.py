@@ -120,10 +120,17 @@ def test_psf_stack_is_the_psfs_one_by_one_with_one_compiled_backprojection(monke
         one = np.asarray(gram.psf(SCAN, TIME, grid, p, kernel_shape=ks))
         np.testing.assert_allclose(stack[j], one, rtol=0, atol=0)  # the same arithmetic
     assert np.all(stack[0, :, :, :3] == 0) and stack[0, :, :, 4].max() > 0  # behind the wall
-    before = fastbp._apply_window._cache_size()
     fast = np.asarray(gram.psf_stack(SCAN, TIME, grid, pts, kernel_shape=ks, windows=FAST))
-    assert fastbp._apply_window._cache_size() - before <= 1  # one program for the 3 windows
     assert np.all(fast[0, :, :, :3] == 0)
+    # the products in numpy (the default on a CPU platform) or as one compiled XLA program
+    # for the 3 windows: the same PSFs, float rounding apart
+    for host in (True, False):
+        monkeypatch.setattr(fastbp, "_host_products", lambda host=host: host)
+        before = fastbp._apply_window._cache_size()
+        routed = np.asarray(gram.psf_stack(SCAN, TIME, grid, pts, kernel_shape=ks,
+                                           windows=FAST))
+        assert fastbp._apply_window._cache_size() - before <= (0 if host else 1)
+        np.testing.assert_allclose(routed, fast, rtol=0, atol=1e-5 * np.abs(fast).max())
     # the union's ladder keeps the fast path's error (2x oversampled): ~1 %, and next to the
     # wall (the first PSF sits 1.5 voxels from it) 5 % already with a window of its own
     for j, bound in enumerate((0.1, 1e-2, 1e-2)):

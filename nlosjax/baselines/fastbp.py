@@ -324,15 +324,20 @@ def _lateral_fft(gr, gi, plan):
 
 
 @jax.jit
-def _apply(plan: FastBackprojector, data):
-    n_sx, n_sy = plan.scan_shape
-    n_vx, n_vy, n_vz = plan.vox_shape
+def _spectrum(plan: FastBackprojector, data):
+    """``(F, n_sx, n_sy)``: the transients on the ladder, transformed along ``q``, on the
+    scan lattice."""
     g = _ladder_values(plan, data) * plan.q_weight[None, :]  # (n_pairs, L)
     gh = jnp.fft.rfft(g, axis=-1)  # (n_pairs, F)
-    F = gh.shape[-1]
     if plan.order is not None:
         gh = gh[plan.order]
-    gh = gh.T.reshape(F, n_sx, n_sy)
+    return gh.T.reshape(gh.shape[-1], *plan.scan_shape)
+
+
+def _apply(plan: FastBackprojector, data):
+    n_vx, n_vy, n_vz = plan.vox_shape
+    gh = _spectrum(plan, data)
+    F = gh.shape[0]
     gr, gi = jnp.real(gh), jnp.imag(gh)
     if plan.lateral == "matmul":
         br, bi = _lateral_matmul(gr, gi, plan)
@@ -596,7 +601,7 @@ def _build(xs, ys, z_w, t0, w, n_t, grid, falloff, interp, cosines, oversample, 
 
 def fast_backproject_windows(scan: Scan, time: TimeAxis, los, shape, voxel_size, datas, *,
                              z_min: float, interp: str = "linear", oversample: float = 2.0,
-                             dtype=None, progress=None):
+                             dtype=None, progress=None, host: bool | None = None):
     """The fast backprojection of one transient set per window of one voxel lattice.
 
     Built for the PSFs of a kernel (:func:`nlosjax.gram.psf_stack`): one plan is prepared for
@@ -626,6 +631,9 @@ def fast_backproject_windows(scan: Scan, time: TimeAxis, los, shape, voxel_size,
         Ladder nodes per time bin (see :func:`fast_backprojector`).
     progress : callable, optional
         Wraps the iteration over the windows (a progress bar).
+    host : bool, optional
+        Run the lateral and depth products in numpy on the host (:func:`_host_windows`)
+        rather than as one compiled XLA program; default: on a CPU platform.
 
     Returns
     -------
@@ -658,13 +666,56 @@ def fast_backproject_windows(scan: Scan, time: TimeAxis, los, shape, voxel_size,
     plan = fast_backprojector(scan, time, union, falloff=False, interp=interp, cosines=False,
                               oversample=oversample, lateral="matmul", dtype=dtype, cache=False)
     kz = shape[2]
+    offsets = np.stack([off[:, 0], off[:, 1], off[:, 2] - skip + kz], axis=1)
+    if host is None:
+        host = _host_products()
+    if host:
+        return _host_windows(plan, datas, offsets, shape, it)
     # zero depth rows before the union's first layer: the layers of a window behind z_min read
     # them, and every dynamic slice of one size stays in range
     depth = tuple(jnp.concatenate([jnp.zeros((kz, a.shape[1]), a.dtype), a]) for a in plan.depth)
-    offsets = jnp.asarray(np.stack([off[:, 0], off[:, 1], off[:, 2] - skip + kz], axis=1),
-                          jnp.int32)
+    offsets = jnp.asarray(offsets, jnp.int32)
     return jnp.stack([_apply_window(plan, depth, jnp.asarray(datas[j], plan.q_ladder.dtype),
                                     offsets[j], shape) for j in it])
+
+
+_window_spectrum = jax.jit(_spectrum)
+
+
+def _host_products() -> bool:
+    """Whether :func:`fast_backproject_windows` runs its products in numpy by default: on a
+    CPU platform (:func:`_host_windows`)."""
+    return jax.default_backend() == "cpu"
+
+
+def _host_windows(plan: FastBackprojector, datas, offsets, shape, it):
+    """:func:`fast_backproject_windows`'s lateral and depth products on the host, in numpy.
+
+    On a CPU platform the host BLAS runs these batched complex products (one small matrix per
+    frequency) faster than XLA's batched dots (on 2 AMD EPYC cores OpenBLAS ``cgemm`` reached
+    60–95 GFLOP/s, XLA's real batched dots 22–55), and nothing is compiled but the ladder's
+    transform: a 64² scan's nine PSF windows into 64³ (plan build included) took 3.7 s
+    instead of 4.1 s in a fresh process, 2.6 s instead of 3.2 s once compiled. The same
+    products as :func:`_apply`, in complex arithmetic (the kernel 1.7e-7 apart)."""
+    kx, ky, kz = shape
+    real = np.dtype(plan.q_ladder.dtype)
+    cplx = np.result_type(real, np.complex64)
+    cx = (np.asarray(plan.lat_x[0]) + 1j * np.asarray(plan.lat_x[1])).astype(cplx)
+    cy = (np.asarray(plan.lat_y[0]) + 1j * np.asarray(plan.lat_y[1])).astype(cplx)
+    # zero depth rows before the union's first layer, as in the device route
+    er, ei = (np.concatenate([np.zeros((kz, a.shape[1]), real), np.asarray(a)])
+              for a in plan.depth)
+    F = cx.shape[0]
+    out = np.empty((len(offsets), kx, ky, kz), real)
+    for j in it:
+        gh = np.asarray(_window_spectrum(plan, jnp.asarray(datas[j], real)))
+        ox, oy, oz = (int(o) for o in offsets[j])
+        t = gh @ cy[:, :, oy:oy + ky]  # (F, n_sx, ky)
+        b = (cx[:, ox:ox + kx, :] @ t).reshape(F, kx * ky)
+        vals = er[oz:oz + kz] @ np.ascontiguousarray(b.real) - \
+            ei[oz:oz + kz] @ np.ascontiguousarray(b.imag)
+        out[j] = vals.reshape(kz, kx, ky).transpose(1, 2, 0)
+    return jnp.asarray(out)
 
 
 def psf_windows(scan: Scan, time: TimeAxis, los, shape, voxel_size, datas, *, z_min: float,

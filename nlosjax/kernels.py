@@ -260,16 +260,17 @@ def rank1(stack):
     return kernel.reshape(stack.shape[1:]), coef, energy
 
 
-def _rank1_from_eigh(M, evals, u):
-    """:func:`rank1` from the eigenvalues of ``M Mᵀ`` (ascending) and its top eigenvector."""
-    s1 = jnp.sqrt(jnp.maximum(evals[-1], 0.0))
-    v = (u @ M) / jnp.where(s1 > 0, s1, 1.0)
+def _rank1_from_eigh(M, evals, u, xp=jnp):
+    """:func:`rank1` from the eigenvalues of ``M Mᵀ`` (ascending) and its top eigenvector;
+    ``xp``: the array namespace (``numpy`` on the host)."""
+    s1 = xp.sqrt(xp.maximum(evals[-1], 0.0))
+    v = (u @ M) / xp.where(s1 > 0, s1, 1.0)
     coef = u * s1
-    scale = jnp.mean(coef)
+    scale = xp.mean(coef)
     kernel = v * scale
-    energy = evals[-1] / jnp.maximum(jnp.sum(jnp.maximum(evals, 0.0)), jnp.finfo(M.dtype).tiny)
-    sign = jnp.where(jnp.sum(kernel) < 0, -1.0, 1.0)
-    return kernel * sign, coef / jnp.where(scale == 0, 1, scale), energy
+    energy = evals[-1] / xp.maximum(xp.sum(xp.maximum(evals, 0.0)), xp.finfo(M.dtype).tiny)
+    sign = xp.where(xp.sum(kernel) < 0, -1.0, 1.0)
+    return kernel * sign, coef / xp.where(scale == 0, 1, scale), energy
 
 
 def _mirror_sources(how, shape) -> tuple[np.ndarray, np.ndarray]:
@@ -289,33 +290,22 @@ def _mirror_sources(how, shape) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(rows, np.int32), np.asarray(src, np.int32)
 
 
-@jax.jit
-def _gathered_gram(computed, rows, src):
-    """The PSFs ``computed[rows]`` read at the lateral cells ``src`` (their mirror images) as
-    rows ``M``, and their Gram ``M Mᵀ``: one compiled program whose shape depends on the array
-    shapes only."""
-    n, kx, ky, kz = computed.shape
-    M = computed.reshape(n, kx * ky, kz)[rows[:, None], src].reshape(rows.shape[0], -1)
-    return M, M @ M.T
-
-
-_finish_rank1 = jax.jit(_rank1_from_eigh)
-
-
 def _mirrored_rank1(computed, how):
     """:func:`rank1` of the computed PSFs and their mirror images (``how``: one
-    ``(psf, transpose, flip_x, flip_y)`` per sample point). One gather reads every mirror
-    image, so the compiled program does not grow with the orbits (the 27 flips and transposes
-    as one program each took 1.3 s of a 64² scan's first calibration into 64³ to compile).
-    The (n, n) eigenproblem is solved on the host, in float64: XLA's ``eigh`` took 0.2–0.3 s
-    of a fresh process's calibration to compile."""
+    ``(psf, transpose, flip_x, flip_y)`` per sample point), on the host in numpy: one gather
+    reads every mirror image, the (n, n) Gram is one BLAS product and its eigenproblem is
+    solved in float64. As XLA programs, the gather, the Gram, ``eigh`` and the rank-1 step
+    took 0.3–0.5 s of a fresh process's calibration to compile (the 27 flips and transposes
+    as one program each, 1.3 s); here they compile nothing."""
     rows, src = _mirror_sources(how, computed.shape[1:3])
-    M, C = _gathered_gram(computed, jnp.asarray(rows), jnp.asarray(src))
-    evals, evecs = np.linalg.eigh(np.asarray(C, np.float64))
-    dt = np.dtype(M.dtype)  # cast on the host: an eager device cast compiles a program
-    kernel, coef, energy = _finish_rank1(M, jnp.asarray(evals.astype(dt)),
-                                         jnp.asarray(evecs[:, -1].astype(dt)))
-    return kernel.reshape(computed.shape[1:]), coef, energy
+    c = np.asarray(computed)
+    n, kx, ky, kz = c.shape
+    M = c.reshape(n, kx * ky, kz)[rows[:, None], src].reshape(len(rows), -1)
+    evals, evecs = np.linalg.eigh((M @ M.T).astype(np.float64))
+    dt = M.dtype
+    kernel, coef, energy = _rank1_from_eigh(M, evals.astype(dt), evecs[:, -1].astype(dt), np)
+    return (jnp.asarray(kernel.reshape(computed.shape[1:]).astype(dt)),
+            jnp.asarray(coef.astype(dt)), float(energy))
 
 
 def _windows_name(windows) -> str:

@@ -87,13 +87,20 @@ jax.block_until_ready(m.data)
 def timed(fn):
     s = time.perf_counter(); jax.block_until_ready(fn()); return time.perf_counter() - s
 bp1 = timed(lambda: nj.backproject(m, grid))
-bpw = timed(lambda: nj.backproject(m, grid))
+# warm figures: the best of three (this machine's speed moves by tens of % between calls)
+bpw = min(timed(lambda: nj.backproject(m, grid)) for _ in range(3))
 s = time.perf_counter()
 p = nj.plan(m, grid, kernel_options={{"lattice_proxy": {proxy}}})
 jax.block_until_ready(p(m)); first = time.perf_counter() - s
 m2 = m.with_data(m.data * 1.3)
-s = time.perf_counter(); jax.block_until_ready(p(m2)); warm = time.perf_counter() - s
+warm = min(timed(lambda: p(m2)) for _ in range(3))
+# the deconvolution's own cost: the apply against a plan of the backprojection alone (the
+# same jitted backprojection inside; the eager call above is not jitted as one program)
+pb = nj.plan(m, grid, method="bp")
+jax.block_until_ready(pb(m))
+bp_plan = min(timed(lambda: pb(m2)) for _ in range(3))
 print(json.dumps({{"bp_first": bp1, "bp_warm": bpw, "first": first, "warm": warm,
+                  "bp_plan": bp_plan,
                   "kernel_s": p.info["time_kernel_s"]}}))
 """
 
@@ -123,9 +130,10 @@ def main():
         print(f"  kernel on {'the lattice' if proxy else 'the points'}: plan + first apply "
               f"{r['first']:.1f} s (kernel {r['kernel_s']:.1f} s), warm apply {r['warm']:.2f} s;"
               f" one voxel backprojection {r['bp_warm']:.2f} s warm ({r['bp_first']:.2f} s "
-              f"first): first call {r['first'] / r['bp_warm']:.1f}× a backprojection, "
-              f"deconvolution {(r['warm'] - r['bp_warm']) / r['bp_warm'] * 100:.0f} % of one "
-              f"[{time.perf_counter() - t:.0f} s]", flush=True)
+              f"first; warm: best of 3): first call {r['first'] / r['bp_warm']:.1f}× a "
+              f"backprojection, deconvolution "
+              f"{(r['warm'] - r['bp_plan']) / r['bp_plan'] * 100:.0f} % of one (a plan of bp, "
+              f"warm: {r['bp_plan']:.2f} s) [{time.perf_counter() - t:.0f} s]", flush=True)
 
 
 if __name__ == "__main__":

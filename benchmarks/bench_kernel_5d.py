@@ -8,7 +8,8 @@ RMSE and IoU. Last, the first call of ``nj.plan`` + its apply in a fresh process
 cache, compilation included) beside one warm voxel backprojection of this process. The exact
 calibration takes ~5 minutes on 2 cores.
 
-Run:  python benchmarks/bench_kernel_5d.py [--quick]   (--quick: 8²×8² into 16³)
+Run:  python benchmarks/bench_kernel_5d.py [--quick] [--first-call]
+(--quick: 8²×8² into 16³; --first-call: only the first call and the warm BP)
 """
 
 from __future__ import annotations
@@ -67,6 +68,8 @@ def first_call(quick: bool) -> dict:
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--first-call", action="store_true",
+                    help="only the warm backprojection and the fresh-process first call")
     args = ap.parse_args()
     print(f"machine: {machine()}")
     scan, t, grid = setup("5d", args.quick)
@@ -75,6 +78,15 @@ def main():
     _, t_bp = _timed(lambda: nj.reconstruct(bp_probe, grid, "bp").albedo)
     print(f"5D {scan.n_pairs} pairs -> {grid.shape}; one voxel backprojection (warm): "
           f"{t_bp:.2f} s")
+    if not args.first_call:
+        kernels_and_scores(scan, t, grid, t_bp, args.quick)
+    fc = first_call(args.quick)
+    print(f"first call (fresh process, empty cache): plan + apply {fc['seconds']:.1f} s "
+          f"(kernel {fc['kernel_s']:.1f} s, by {fc['psfs']} PSFs) = {fc['seconds'] / t_bp:.2f}× "
+          f"one warm voxel backprojection ({t_bp:.2f} s)")
+
+
+def kernels_and_scores(scan, t, grid, t_bp, quick):
     fast, t_fast = _timed(kernels.sampled_kernel, scan, t, grid, cache=False,
                           windows=psf_windows_for("auto"))
     exact, t_exact = _timed(kernels.sampled_kernel, scan, t, grid, cache=False)
@@ -87,16 +99,12 @@ def main():
           f"{fast.info['n_psfs_computed']} of {fast.info['n_psfs']}")
     print(f"{'scene':<8}{'photons':>9}{'kernel':>11}{'rmse mm':>9}{'IoU':>6}")
     for name, photons, m, gt_depth, mask in noisy_captures(
-            scan, t, grid, (1e5, 1e7), 20_000 if args.quick else 50_000):
+            scan, t, grid, (1e5, 1e7), 20_000 if quick else 50_000):
         for label, k in (("histogram", fast), ("exact", exact)):
             r = nj.reconstruct(m, grid, "gram-wiener", kernel=k)
             s = metrics.score(np.asarray(r.albedo, np.float64), grid, gt_depth, mask)
             print(f"{name:<8}{photons:>9.0e}{label:>11}{s['depth_rmse'] * 1e3:>9.2f}"
                   f"{s['iou']:>6.3f}")
-    fc = first_call(args.quick)
-    print(f"first call (fresh process, empty cache): plan + apply {fc['seconds']:.1f} s "
-          f"(kernel {fc['kernel_s']:.1f} s, by {fc['psfs']} PSFs) = {fc['seconds'] / t_bp:.2f}× "
-          f"one warm voxel backprojection ({t_bp:.2f} s)")
 
 
 if __name__ == "__main__":

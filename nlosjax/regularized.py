@@ -22,6 +22,7 @@ from typing import Any, Literal
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .deconv import (
     FullOptions,
@@ -162,9 +163,12 @@ def prior_solver(method: str, opts) -> tuple:
         relax = _check_positive("relax", opts["relax"])
         if relax >= 2:
             raise ValueError(f"relax: expected an over-relaxation in (0, 2), got {relax}")
+        accelerate = opts["accelerate"]
+        if not isinstance(accelerate, bool | np.bool_):
+            raise ValueError(f"accelerate: expected True or False, got {accelerate!r}")
         solver = ADMM(rtol=_check_positive("rtol", opts["rtol"]),
                       max_steps=int(opts["max_steps"]), mu=_check_positive("mu", opts["mu"]),
-                      adapt=bool(opts["adapt"]), relax=relax)
+                      adapt=bool(opts["adapt"]), relax=relax, accelerate=bool(accelerate))
         tv_iterations = 1  # ADMM's TV step is exact in its own splitting
     else:
         raise ValueError(f"method: expected 'gram-fista' or 'gram-admm', got {method!r}")
@@ -304,14 +308,16 @@ class FISTAOptions(PriorOptions):
 @dataclasses.dataclass(frozen=True, eq=False)
 class ADMMOptions(PriorOptions):
     """Options of ``gram-admm``: :class:`PriorOptions` and ADMM's ``rtol``, ``max_steps``,
-    ``mu`` (the penalty relative to the unit Tikhonov term), ``adapt`` (residual balancing)
-    and ``relax`` (over-relaxation in (0, 2))."""
+    ``mu`` (the penalty relative to the unit Tikhonov term), ``adapt`` (residual balancing),
+    ``accelerate`` (fast ADMM with restart) and ``relax`` (over-relaxation in (0, 2), with
+    ``accelerate=False`` only)."""
 
-    rtol: float = 1e-3
+    rtol: float = 2e-3
     max_steps: int = 300
-    mu: float = 100.0
+    mu: float = 50.0
     adapt: bool = False
-    relax: float = 1.8
+    accelerate: bool = True
+    relax: float = 1.0
 
 
 @register_method("gram-fista", FISTAOptions)
@@ -330,10 +336,20 @@ def _gram_admm(meas, grid, opts: ADMMOptions, *, timer, operators=SINGLE_DEVICE)
     """Regularised Gram deconvolution by ADMM: the u-update exact in the Fourier domain (one
     FFT pair per step), the separable priors' and TV's updates exact in their splits.
 
-    ``mu``: the penalty relative to the unit Tikhonov term; ``relax``: over-relaxation
-    (Boyd et al. §3.4.3); ``adapt``: residual balancing (§3.4.1). Measured (2 cores), steps to
-    rtol 1e-3: ``mu=100, relax=1.8`` (default) 48–60 on four simulations and 86 on the SU
-    capture; ``mu=30, relax=1.8`` 32–38 and 185; ``mu=100, relax=1`` 62–77 and 144.
+    ``mu``: the penalty relative to the unit Tikhonov term; ``accelerate``: fast ADMM with
+    restart (Goldstein et al. 2014; :func:`nlosjax.wiener_priors.admm_step`); ``relax``:
+    over-relaxation (Boyd et al. §3.4.3, with ``accelerate=False``); ``adapt``: residual
+    balancing (§3.4.1).
+
+    Why the defaults (``accelerate=True, mu=50, rtol=2e-3``), measured on 2 cores with
+    non-negativity on data_s_u (32×32×48), the toy (52³) and the demo scene, each against
+    its solution at rtol 1e-6 (114–243 steps): 43, 62 and 40 steps, 0.9–2.3 % from it. The
+    previous defaults (``accelerate=False, mu=100, relax=1.8, rtol=1e-3``) took 63, 98 and
+    60 steps and stopped 3.1–4.0 % from it; at rtol 1e-3 the accelerated run takes 49, 81
+    and 51 steps to 0.4–0.55 %. With over-relaxation the momentum helped less (relax 1.5:
+    37 and 81 steps to rtol 1e-3 on data_s_u and the toy, against 47 and 66 with relax 1).
+    Plain ADMM at ``mu=100, relax=1.8`` had taken 48–60 steps on four simulations and 86 on
+    data_s_u at 64³ (``mu=30``: 32–38 and 185; ``relax=1``: 62–77 and 144).
     """
     return _gram_regularised("gram-admm", meas, grid, opts, timer, operators)
 

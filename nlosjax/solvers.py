@@ -215,9 +215,13 @@ class ADMM(eqx.Module):
         the dual one and halves in the opposite case (scaled duals rescaled to match).
     relax : float
         Over-relaxation α ∈ (0, 2) (Boyd et al. §3.4.3), for a
-        :class:`~nlosjax.wiener_priors.WienerPriorProblem` (the methods run 1.8: with
-        ``mu=100`` it cut the steps to rtol 1e-3 from 62–77 to 48–60 on four simulations and
-        from 144 to 86 on the SU capture).
+        :class:`~nlosjax.wiener_priors.WienerPriorProblem` (with ``mu=100``, 1.8 cut the
+        steps to rtol 1e-3 from 62–77 to 48–60 on four simulations and from 144 to 86 on the
+        SU capture).
+    accelerate : bool
+        Fast ADMM with restart (Goldstein et al. 2014) for a
+        :class:`~nlosjax.wiener_priors.WienerPriorProblem`, with ``relax=1``
+        (:func:`~nlosjax.wiener_priors.admm_step`); ``gram-admm`` runs it.
     """
 
     rtol: float = 1e-4
@@ -225,6 +229,13 @@ class ADMM(eqx.Module):
     mu: float | None = None
     adapt: bool = eqx.field(static=True, default=True)
     relax: float = eqx.field(static=True, default=1.0)
+    accelerate: bool = eqx.field(static=True, default=False)
+
+    def __check_init__(self):
+        if self.accelerate and self.relax != 1.0:
+            raise ValueError(f"relax: over-relaxation does not combine with accelerate=True "
+                             f"(fast ADMM's momentum); got relax={self.relax}: pass relax=1 "
+                             "or accelerate=False")
 
     def _mu(self, problem):
         if self.mu is not None:
@@ -264,10 +275,11 @@ class ADMM(eqx.Module):
 
     def init(self, problem: LeastSquares, x0):
         if isinstance(problem, WienerPriorProblem):
-            return admm_init(problem, x0, self._mu(problem))
-        if self.relax != 1.0:
-            raise ValueError("relax: over-relaxation is implemented for a WienerPriorProblem "
-                             "only; use relax=1 on a LeastSquares problem")
+            return admm_init(problem, x0, self._mu(problem), self.accelerate)
+        if self.relax != 1.0 or self.accelerate:
+            raise ValueError("relax, accelerate: over-relaxation and acceleration are "
+                             "implemented for a WienerPriorProblem only; use relax=1 and "
+                             "accelerate=False on a LeastSquares problem")
         G, K, dtd, _, window, b, kmax = self._setup(problem)
         f = G.fft_shape
         u = G._pad_origin(x0 * G.weight[None, None, :])
@@ -281,7 +293,7 @@ class ADMM(eqx.Module):
 
     def step(self, problem: LeastSquares, c):
         if isinstance(problem, WienerPriorProblem):
-            return admm_step(problem, c, self.adapt, self.relax)
+            return admm_step(problem, c, self.adapt, self.relax, self.accelerate)
         G, K, dtd, (support, inner), window, b, kmax = self._setup(problem)
         tv, seps = self._parts(problem.prior)
         f = G.fft_shape

@@ -219,39 +219,58 @@ def laplacian_symbol(fft_shape, dtype):
     return (w[0] + w[1] + w[2]).astype(dtype)  # fftfreq is float64 under x64
 
 
-def admm_init(problem: WienerPriorProblem, u0, mu):
+#: Accelerated ADMM's restart factor η (Goldstein et al. 2014, Alg. 8): momentum continues
+#: while the combined residual falls below η times the previous one.
+RESTART_ETA = 0.999
+_SPLITS = ("z1", "y1", "z2", "y2")
+
+
+def admm_init(problem: WienerPriorProblem, u0, mu, accelerate: bool = False):
     """ADMM's state for ``J`` (splits ``z₁ = u`` for the separable priors, ``z₂ = ∇u`` for
-    TV)."""
+    TV); with ``accelerate``, also the extrapolated splits the next step starts from
+    (``"h"`` + name), the momentum ``alpha`` and the last combined residual ``comb``."""
     z2 = circular_gradient(u0)
-    return {"u": u0, "z1": u0, "y1": jnp.zeros_like(u0), "z2": z2, "y2": jnp.zeros_like(z2),
-            "res": jnp.asarray(jnp.inf, u0.dtype), "mu": jnp.asarray(mu, u0.dtype),
-            "obj": jnp.asarray(jnp.nan, u0.dtype), "k": jnp.asarray(0)}
+    c = {"u": u0, "z1": u0, "y1": jnp.zeros_like(u0), "z2": z2, "y2": jnp.zeros_like(z2),
+         "res": jnp.asarray(jnp.inf, u0.dtype), "mu": jnp.asarray(mu, u0.dtype),
+         "obj": jnp.asarray(jnp.nan, u0.dtype), "k": jnp.asarray(0)}
+    if accelerate:
+        c.update({"h" + n: c[n] for n in _SPLITS})
+        c.update(alpha=jnp.asarray(1.0, u0.dtype), comb=jnp.asarray(jnp.inf, u0.dtype))
+    return c
 
 
-def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0):
+def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0,
+              accelerate: bool = False):
     """One ADMM step on ``J``: the u-update ``((|K′|²/λ + 1) + μ(1 + ∇ᵀ∇)) u = …`` is exact and
     diagonal after one ``rfftn`` (one FFT pair per step); the z-updates are the priors' proxes
-    (separable: per voxel; TV: shrinkage of the differences inside the volume)."""
+    (separable: per voxel; TV: shrinkage of the differences inside the volume).
+
+    ``accelerate``: fast ADMM with restart (Goldstein, O'Donoghue, Setzer & Baraniuk 2014,
+    Alg. 8; ``relax`` must be 1): the step starts from splits extrapolated along the last
+    change with Nesterov's momentum, and restarts from the previous iterate whenever the
+    combined primal–dual residual stops falling (by :data:`RESTART_ETA`). The stopping rule
+    still compares consecutive iterates, not the extrapolated points."""
     tv, seps = split_prior(problem.prior)
     vol, inner = volume_masks(problem.fft_shape, problem.vol_shape)
     lam, mu = problem.lam, c["mu"]
     f = problem.fft_shape
     K = problem.kernel_hat
-    r = c["z1"] - c["y1"]
+    start = {n: c[("h" if accelerate else "") + n] for n in _SPLITS}
+    r = start["z1"] - start["y1"]
     den = jnp.abs(K) ** 2 / lam + 1.0 + mu
     if tv is not None:
-        r = r + circular_gradient_t(c["z2"] - c["y2"])
+        r = r + circular_gradient_t(start["z2"] - start["y2"])
         den = den + mu * laplacian_symbol(f, r.dtype)
     uh = (jnp.conj(K) * problem.b_hat / lam + mu * jnp.fft.rfftn(r)) / den
     u = jnp.fft.irfftn(uh, s=f)
     # over-relaxation (Boyd et al. §3.4.3): the z- and dual updates see α·u + (1 − α)·z_prev
-    ur = relax * u + (1.0 - relax) * c["z1"]
-    v1 = ur + c["y1"]
+    ur = relax * u + (1.0 - relax) * start["z1"]
+    v1 = ur + start["y1"]
     z1 = v1 if seps is None else jnp.where(vol, seps.prox(v1, 1.0 / mu), v1)
     if tv is not None:
         gu = circular_gradient(u)
-        gr = relax * gu + (1.0 - relax) * c["z2"]
-        v2 = gr + c["y2"]
+        gr = relax * gu + (1.0 - relax) * start["z2"]
+        v2 = gr + start["y2"]
         k = jnp.asarray(tv.weight, u.dtype) / mu
         if tv.isotropic:
             nrm = jnp.sqrt(jnp.sum(jnp.where(inner, v2, 0.0) ** 2, axis=0, keepdims=True))
@@ -259,11 +278,11 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0):
         else:
             z2 = jnp.sign(v2) * jnp.maximum(jnp.abs(v2) - k, 0.0)
         z2 = jnp.where(inner, z2, v2)
-        y2 = c["y2"] + gr - z2
+        y2 = start["y2"] + gr - z2
         split2 = jnp.linalg.norm(jnp.where(inner, gu - z2, 0.0))
     else:
-        z2, y2, split2 = c["z2"], c["y2"], 0.0
-    y1 = c["y1"] + ur - z1
+        z2, y2, split2 = start["z2"], start["y2"], 0.0
+    y1 = start["y1"] + ur - z1
     # stop when the image stops changing and the splits agree with it (relative, on the volume)
     nz = jnp.maximum(jnp.linalg.norm(jnp.where(vol, z1, 0.0)), jnp.finfo(u.dtype).tiny)
     change = jnp.linalg.norm(jnp.where(vol, z1 - c["z1"], 0.0)) / nz
@@ -280,8 +299,32 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0):
         new_mu = jnp.where(go & (split > 10 * change), 2 * mu,
                            jnp.where(go & (change > 10 * split), mu / 2, mu))
     ratio = mu / new_mu  # scaled duals y = λ/μ follow the penalty
-    return {"u": u, "z1": z1, "y1": y1 * ratio, "z2": z2, "y2": y2 * ratio, "res": res,
-            "mu": new_mu, "obj": obj.real.astype(u.dtype), "k": c["k"] + 1}
+    out = {"u": u, "z1": z1, "y1": y1 * ratio, "z2": z2, "y2": y2 * ratio, "res": res,
+           "mu": new_mu, "obj": obj.real.astype(u.dtype), "k": c["k"] + 1}
+    if accelerate:
+        # the TV split only where there is one (else z₂, y₂ stay put: no traffic on them)
+        names = _SPLITS if tv is not None else _SPLITS[:2]
+        out.update(_momentum(c, start, {"z1": z1, "y1": y1, "z2": z2, "y2": y2}, ratio,
+                             mu != new_mu, names))
+    return out
+
+
+def _momentum(c, start, new, ratio, mu_changed, names):
+    """Fast ADMM's extrapolation or restart (Goldstein et al. 2014, Alg. 8) of the splits
+    ``names``, from the step's start ``start``, its result ``new`` and the previous iterate
+    in ``c``."""
+    comb = sum(jnp.sum((new[n] - start[n]) ** 2) for n in names)
+    go = (comb < RESTART_ETA * c["comb"]) & ~mu_changed  # a new penalty restarts too
+    alpha = (1.0 + jnp.sqrt(1.0 + 4.0 * c["alpha"] ** 2)) / 2.0
+    beta = (c["alpha"] - 1.0) / alpha
+    out = {"h" + n: c["h" + n] for n in _SPLITS}
+    for n in names:
+        scale = ratio if n[0] == "y" else 1.0
+        ahead = new[n] + beta * (new[n] - c[n])
+        out["h" + n] = jnp.where(go, ahead, c[n]) * scale
+    out["alpha"] = jnp.where(go, alpha, 1.0).astype(c["alpha"].dtype)
+    out["comb"] = jnp.where(go, comb, c["comb"] / RESTART_ETA).astype(c["comb"].dtype)
+    return out
 
 
 def admm_value(problem: WienerPriorProblem, c):

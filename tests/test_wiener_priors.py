@@ -83,12 +83,15 @@ def test_admm_and_fista_solve_the_same_problem(weights):
 
 
 @pytest.mark.float64
-def test_admm_tv_minimises_the_tv_objective():
+@pytest.mark.parametrize("accelerate", [False, True])
+def test_admm_tv_minimises_the_tv_objective(accelerate):
     """ADMM's TV split minimises the same J as FISTA's FGP prox (the slow test above checks the
-    solutions agree): its converged objective is below any FISTA iterate's."""
+    solutions agree): its converged objective is below any FISTA iterate's, with the momentum
+    of fast ADMM on both splits too."""
     prior = make_prior(nonneg=True, tv=0.02, tv_iterations=50)
     _, _, p = _problem(prior)
-    sa = solve(ADMM(rtol=1e-8, max_steps=20000, adapt=False), p, p.wiener())
+    sa = solve(ADMM(rtol=1e-8, max_steps=20000, adapt=False, accelerate=accelerate), p,
+               p.wiener())
     sf = solve(FISTA(rtol=1e-12, max_steps=300), p, p.wiener())
     assert bool(sa.converged)
     ja, jf, jw = (float(p.objective(v)) for v in (sa.value, sf.value, p.prox(p.wiener(), 1.0)))
@@ -97,10 +100,11 @@ def test_admm_tv_minimises_the_tv_objective():
 
 
 @pytest.mark.float64
-@pytest.mark.parametrize("relax", [1.0, 1.8])
-def test_nonneg_solution_satisfies_kkt(relax):
+@pytest.mark.parametrize("relax, accelerate", [(1.0, False), (1.8, False), (1.0, True)])
+def test_nonneg_solution_satisfies_kkt(relax, accelerate):
     _, _, p = _problem(make_prior(nonneg=True))
-    sol = solve(ADMM(rtol=1e-10, max_steps=20000, adapt=False, relax=relax), p, p.wiener())
+    sol = solve(ADMM(rtol=1e-10, max_steps=20000, adapt=False, relax=relax,
+                     accelerate=accelerate), p, p.wiener())
     u, g = sol.value, p.gradient(sol.value)
     gv, uv = p.volume(g), p.volume(u)
     scale = float(jnp.max(jnp.abs(p.gradient(jnp.zeros_like(u)))))
@@ -129,9 +133,37 @@ def test_relax_is_checked():
     G = _G(jnp.ones((3, 3, 3)), (4, 4, 4))
     with pytest.raises(ValueError, match="relax"):
         solve(ADMM(relax=1.5), LeastSquares(G, jnp.ones((4, 4, 4))))
+    with pytest.raises(ValueError, match="accelerate"):
+        solve(ADMM(accelerate=True), LeastSquares(G, jnp.ones((4, 4, 4))))
+    with pytest.raises(ValueError, match="relax.*accelerate"):  # momentum or over-relaxation
+        ADMM(relax=1.5, accelerate=True)
     m, grid, _ = _s_capture(1e5)
     with pytest.raises(ValueError, match="relax"):
         nj.reconstruct(m, grid, method="gram-admm", relax=2.0)
+    with pytest.raises(ValueError, match="relax.*accelerate=False"):
+        nj.reconstruct(m, grid, method="gram-admm", relax=1.5)
+    with pytest.raises(ValueError, match="accelerate"):
+        nj.reconstruct(m, grid, method="gram-admm", accelerate="yes")
+
+
+@pytest.mark.float64
+def test_fast_admm_needs_fewer_steps_to_the_same_rule():
+    """Fast ADMM (momentum, restart) and plain ADMM stop by one rule (consecutive iterates
+    within rtol): to rtol 1e-6 the fast one takes fewer than 2/3 of the steps (109 against
+    252 here) and stops no farther from the solution."""
+    _, _, p = _problem(make_prior(nonneg=True))
+    ref = solve(ADMM(rtol=1e-12, max_steps=20000, adapt=False, accelerate=True), p,
+                p.wiener())
+    peak = float(jnp.max(jnp.abs(p.albedo(ref.value))))
+    steps, err = {}, {}
+    for acc in (False, True):
+        s = solve(ADMM(rtol=1e-6, max_steps=5000, mu=50.0, adapt=False, accelerate=acc), p,
+                  p.wiener())
+        assert bool(s.converged)
+        steps[acc] = int(s.iterations)
+        err[acc] = float(jnp.max(jnp.abs(p.albedo(s.value) - p.albedo(ref.value)))) / peak
+    assert steps[True] < 2 * steps[False] / 3
+    assert err[True] <= err[False] and err[True] < 1e-4
 
 
 def _s_capture(photons):

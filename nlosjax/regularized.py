@@ -312,9 +312,9 @@ class ADMMOptions(PriorOptions):
     ``accelerate`` (fast ADMM with restart) and ``relax`` (over-relaxation in (0, 2), with
     ``accelerate=False`` only)."""
 
-    rtol: float = 2e-3
+    rtol: float = 1e-3
     max_steps: int = 300
-    mu: float = 50.0
+    mu: float = 100.0
     adapt: bool = False
     accelerate: bool = True
     relax: float = 1.0
@@ -341,15 +341,16 @@ def _gram_admm(meas, grid, opts: ADMMOptions, *, timer, operators=SINGLE_DEVICE)
     over-relaxation (Boyd et al. §3.4.3, with ``accelerate=False``); ``adapt``: residual
     balancing (§3.4.1).
 
-    Why the defaults (``accelerate=True, mu=50, rtol=2e-3``), measured on 2 cores with
-    non-negativity on data_s_u (32×32×48), the toy (52³) and the demo scene, each against
-    its solution at rtol 1e-6 (114–243 steps): 43, 62 and 40 steps, 0.9–2.3 % from it. The
-    previous defaults (``accelerate=False, mu=100, relax=1.8, rtol=1e-3``) took 63, 98 and
-    60 steps and stopped 3.1–4.0 % from it; at rtol 1e-3 the accelerated run takes 49, 81
-    and 51 steps to 0.4–0.55 %. With over-relaxation the momentum helped less (relax 1.5:
-    37 and 81 steps to rtol 1e-3 on data_s_u and the toy, against 47 and 66 with relax 1).
-    Plain ADMM at ``mu=100, relax=1.8`` had taken 48–60 steps on four simulations and 86 on
-    data_s_u at 64³ (``mu=30``: 32–38 and 185; ``relax=1``: 62–77 and 144).
+    Why the defaults (``accelerate=True, mu=100, rtol=1e-3``), measured on 2 cores with
+    non-negativity, each against its solution at rtol 1e-6 (114–243 steps): data_s_u on
+    32×32×48, the toy on 52³ and the demo scene took 59, 64 and 52 steps and stopped 1.0,
+    3.2 and 2.2 % from it; the previous defaults (``accelerate=False, mu=100, relax=1.8``)
+    took 63, 98 and 60 steps to 3.1, 4.0 and 3.7 %. On data_s_u's derived 128³ grid (FFT
+    384×384×256) the accelerated run converged in 133 steps (130 s), the previous one did
+    not in 300 (252 s). ``mu=50`` with ``rtol=2e-3`` did better on the three small cases (43,
+    62, 40 steps, 0.9–2.3 %) but took 247 steps on the 128³ grid. With over-relaxation the
+    momentum helped less (relax 1.5: 37 and 81 steps to rtol 1e-3 on the small data_s_u and
+    the toy at ``mu=50``, against 47 and 66 with relax 1).
     """
     return _gram_regularised("gram-admm", meas, grid, opts, timer, operators)
 

@@ -700,7 +700,12 @@ def _plan_gram_prior(method, kind, bcfg, meas, grid, opts, arrays, info, lambda_
     G = _plan_kernel(meas, grid, opts, arrays, info)
     rule = _plan_lambda(G, kind, bcfg, meas, opts, arrays, info, lambda_rule)
     info["weights"] = weights_of(opts)
-    info["solver"] = (f"{type(solver).__name__} on the Wiener problem with priors, from "
+    how = ""
+    if getattr(solver, "accelerate", False):
+        how = " with momentum (fast ADMM with restart)"
+    elif getattr(solver, "relax", 1.0) != 1.0:
+        how = f" over-relaxed by {solver.relax:g}"
+    info["solver"] = (f"{type(solver).__name__}{how} on the Wiener problem with priors, from "
                       f"{'the Wiener solution' if opts['warm_start'] else 'zero'}, rtol "
                       f"{solver.rtol}, at most {solver.max_steps} steps; gradients through "
                       f"the solution (implicit: the root of the proximal-gradient map's "

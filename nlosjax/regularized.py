@@ -160,12 +160,7 @@ def prior_solver(method: str, opts) -> tuple:
                        max_steps=int(opts["max_steps"]), stepsize=stepsize)
         tv_iterations = opts["tv_iterations"]
     elif method == "gram-admm":
-        relax = _check_positive("relax", opts["relax"])
-        if relax >= 2:
-            raise ValueError(f"relax: expected an over-relaxation in (0, 2), got {relax}")
-        accelerate = opts["accelerate"]
-        if not isinstance(accelerate, bool | np.bool_):
-            raise ValueError(f"accelerate: expected True or False, got {accelerate!r}")
+        accelerate, relax = admm_acceleration(opts)
         solver = ADMM(rtol=_check_positive("rtol", opts["rtol"]),
                       max_steps=int(opts["max_steps"]), mu=_check_positive("mu", opts["mu"]),
                       adapt=bool(opts["adapt"]), relax=relax, accelerate=bool(accelerate))
@@ -210,6 +205,28 @@ _solve_prior_problem = jax.jit(solve_prior_problem,
 #: on the demo scene: no fixed factor is within 3× of the optimum on all of them, so the
 #: default stays GCV's and the factor is an option.
 GCV_SCALE = 1.0
+
+
+def admm_acceleration(opts) -> tuple[bool, float]:
+    """gram-admm's ``(accelerate, relax)`` from its options: ``"auto"`` (the defaults) gives
+    fast ADMM's momentum without TV and over-relaxation by 1.8 with it (measured in the
+    method's docstring: with TV the momentum did not cut the steps and stopped farther from
+    the solution)."""
+    accelerate, relax = opts["accelerate"], opts["relax"]
+    if isinstance(accelerate, str):
+        if accelerate != "auto":
+            raise ValueError(f"accelerate: expected True, False or 'auto', got {accelerate!r}")
+        accelerate = float(opts["tv"]) == 0.0
+    elif not isinstance(accelerate, bool | np.bool_):
+        raise ValueError(f"accelerate: expected True, False or 'auto', got {accelerate!r}")
+    if isinstance(relax, str):
+        if relax != "auto":
+            raise ValueError(f"relax: expected a number in (0, 2) or 'auto', got {relax!r}")
+        relax = 1.0 if accelerate else 1.8
+    relax = _check_positive("relax", relax)
+    if relax >= 2:
+        raise ValueError(f"relax: expected an over-relaxation in (0, 2), got {relax}")
+    return bool(accelerate), relax
 
 
 def lambda_factor(opts) -> float:
@@ -310,14 +327,15 @@ class ADMMOptions(PriorOptions):
     """Options of ``gram-admm``: :class:`PriorOptions` and ADMM's ``rtol``, ``max_steps``,
     ``mu`` (the penalty relative to the unit Tikhonov term), ``adapt`` (residual balancing),
     ``accelerate`` (fast ADMM with restart) and ``relax`` (over-relaxation in (0, 2), with
-    ``accelerate=False`` only)."""
+    ``accelerate=False`` only); ``"auto"`` (:func:`admm_acceleration`): the momentum without
+    TV, over-relaxation by 1.8 with it."""
 
     rtol: float = 1e-3
     max_steps: int = 300
     mu: float = 100.0
     adapt: bool = False
-    accelerate: bool = True
-    relax: float = 1.0
+    accelerate: bool | Literal["auto"] = "auto"
+    relax: float | Literal["auto"] = "auto"
 
 
 @register_method("gram-fista", FISTAOptions)
@@ -341,16 +359,18 @@ def _gram_admm(meas, grid, opts: ADMMOptions, *, timer, operators=SINGLE_DEVICE)
     over-relaxation (Boyd et al. §3.4.3, with ``accelerate=False``); ``adapt``: residual
     balancing (§3.4.1).
 
-    Why the defaults (``accelerate=True, mu=100, rtol=1e-3``), measured on 2 cores with
-    non-negativity, each against its solution at rtol 1e-6 (114–243 steps): data_s_u on
-    32×32×48, the toy on 52³ and the demo scene took 59, 64 and 52 steps and stopped 1.0,
-    3.2 and 2.2 % from it; the previous defaults (``accelerate=False, mu=100, relax=1.8``)
-    took 63, 98 and 60 steps to 3.1, 4.0 and 3.7 %. On data_s_u's derived 128³ grid (FFT
-    384×384×256) the accelerated run converged in 133 steps (130 s), the previous one did
-    not in 300 (252 s). ``mu=50`` with ``rtol=2e-3`` did better on the three small cases (43,
-    62, 40 steps, 0.9–2.3 %) but took 247 steps on the 128³ grid. With over-relaxation the
-    momentum helped less (relax 1.5: 37 and 81 steps to rtol 1e-3 on the small data_s_u and
-    the toy at ``mu=50``, against 47 and 66 with relax 1).
+    Why the defaults (``mu=100, rtol=1e-3``; ``"auto"``: momentum without TV, ``relax=1.8`` with
+    it), measured on 2 cores with non-negativity, each against its solution at rtol 1e-6
+    (114–243 steps): data_s_u on 32×32×48, the toy on 52³ and the demo scene took 59, 64 and 52
+    steps and stopped 1.0, 3.2 and 2.2 % from it; plain ADMM over-relaxed by 1.8 (the previous
+    default) took 63, 98 and 60 steps to 3.1, 4.0 and 3.7 %. On data_s_u's derived 128³ grid
+    (FFT 384×384×256) the accelerated run converged in 133 steps (130 s), the over-relaxed one
+    did not in 300 (252 s). ``mu=50`` with ``rtol=2e-3`` did better on the three small cases
+    (43, 62, 40 steps, 0.9–2.3 %) but took 247 steps on the 128³ grid. Over-relaxation on top of
+    the momentum helped less (relax 1.5: 37 and 81 steps to rtol 1e-3 on the small data_s_u and
+    the toy at ``mu=50``, against 47 and 66 with relax 1). With ``tv=0.1`` the momentum did not
+    help: on the small data_s_u 85 steps either way, stopping 9.6 % from the converged volume
+    against 7.7 % over-relaxed; on the demo 74 steps to 8.3 % against 70 to 7.2 %.
     """
     return _gram_regularised("gram-admm", meas, grid, opts, timer, operators)
 

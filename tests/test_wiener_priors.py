@@ -194,3 +194,16 @@ def test_default_priors_help_and_say_what_they_chose():
     assert s["depth_rmse"] <= w["depth_rmse"] * 1.05 + 1e-9
     assert r.info["lambda_rule"].startswith("gcv")
     assert r.info["weights"]["nonneg"] is True and "why" in r.info["weights"]
+
+
+def test_admm_auto_takes_momentum_without_tv_and_over_relaxation_with_it():
+    import dataclasses
+
+    from nlosjax.regularized import ADMMOptions, admm_acceleration
+
+    o = ADMMOptions()
+    assert admm_acceleration(o) == (True, 1.0)
+    assert admm_acceleration(dataclasses.replace(o, tv=0.1)) == (False, 1.8)
+    assert admm_acceleration(dataclasses.replace(o, accelerate=False)) == (False, 1.8)
+    assert admm_acceleration(dataclasses.replace(o, tv=0.1, accelerate=True)) == (True, 1.0)
+    assert admm_acceleration(dataclasses.replace(o, accelerate=False, relax=1.2)) == (False, 1.2)

@@ -323,7 +323,6 @@ def _lateral_fft(gr, gi, plan):
     return jnp.real(g), jnp.imag(g)
 
 
-@jax.jit
 def _spectrum(plan: FastBackprojector, data):
     """``(F, n_sx, n_sy)``: the transients on the ladder, transformed along ``q``, on the
     scan lattice."""
@@ -334,6 +333,7 @@ def _spectrum(plan: FastBackprojector, data):
     return gh.T.reshape(gh.shape[-1], *plan.scan_shape)
 
 
+@jax.jit
 def _apply(plan: FastBackprojector, data):
     n_vx, n_vy, n_vz = plan.vox_shape
     gh = _spectrum(plan, data)

@@ -163,7 +163,7 @@ def prior_solver(method: str, opts) -> tuple:
         accelerate, relax = admm_acceleration(opts)
         solver = ADMM(rtol=_check_positive("rtol", opts["rtol"]),
                       max_steps=int(opts["max_steps"]), mu=_check_positive("mu", opts["mu"]),
-                      adapt=bool(opts["adapt"]), relax=relax, accelerate=bool(accelerate))
+                      adapt=bool(opts["adapt"]), relax=relax, accelerate=accelerate)
         tv_iterations = 1  # ADMM's TV step is exact in its own splitting
     else:
         raise ValueError(f"method: expected 'gram-fista' or 'gram-admm', got {method!r}")

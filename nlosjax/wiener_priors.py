@@ -228,15 +228,22 @@ _SPLITS = ("z1", "y1", "z2", "y2")
 def admm_init(problem: WienerPriorProblem, u0, mu, accelerate: bool = False):
     """ADMM's state for ``J`` (splits ``z₁ = u`` for the separable priors, ``z₂ = ∇u`` for
     TV); with ``accelerate``, also the extrapolated splits the next step starts from
-    (``"h"`` + name), the momentum ``alpha`` and the last combined residual ``comb``."""
+    (``"h"`` + name, for the splits :func:`_moving_splits`), the momentum ``alpha`` and the
+    last combined residual ``comb``."""
     z2 = circular_gradient(u0)
     c = {"u": u0, "z1": u0, "y1": jnp.zeros_like(u0), "z2": z2, "y2": jnp.zeros_like(z2),
          "res": jnp.asarray(jnp.inf, u0.dtype), "mu": jnp.asarray(mu, u0.dtype),
          "obj": jnp.asarray(jnp.nan, u0.dtype), "k": jnp.asarray(0)}
     if accelerate:
-        c.update({"h" + n: c[n] for n in _SPLITS})
+        c.update({"h" + n: c[n] for n in _moving_splits(problem)})
         c.update(alpha=jnp.asarray(1.0, u0.dtype), comb=jnp.asarray(jnp.inf, u0.dtype))
     return c
+
+
+def _moving_splits(problem: WienerPriorProblem) -> tuple[str, ...]:
+    """The splits an ADMM step updates: ``z₁, y₁``, and ``z₂, y₂`` only with TV (without it
+    they stay put, and fast ADMM carries no extrapolated copies of them)."""
+    return _SPLITS if split_prior(problem.prior)[0] is not None else _SPLITS[:2]
 
 
 def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0,
@@ -255,7 +262,8 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0,
     lam, mu = problem.lam, c["mu"]
     f = problem.fft_shape
     K = problem.kernel_hat
-    start = {n: c[("h" if accelerate else "") + n] for n in _SPLITS}
+    moving = _moving_splits(problem)
+    start = {n: c["h" + n] if accelerate and n in moving else c[n] for n in _SPLITS}
     r = start["z1"] - start["y1"]
     den = jnp.abs(K) ** 2 / lam + 1.0 + mu
     if tv is not None:
@@ -302,10 +310,8 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0,
     out = {"u": u, "z1": z1, "y1": y1 * ratio, "z2": z2, "y2": y2 * ratio, "res": res,
            "mu": new_mu, "obj": obj.real.astype(u.dtype), "k": c["k"] + 1}
     if accelerate:
-        # the TV split only where there is one (else z₂, y₂ stay put: no traffic on them)
-        names = _SPLITS if tv is not None else _SPLITS[:2]
         out.update(_momentum(c, start, {"z1": z1, "y1": y1, "z2": z2, "y2": y2}, ratio,
-                             mu != new_mu, names))
+                             mu != new_mu, moving))
     return out
 
 
@@ -317,7 +323,7 @@ def _momentum(c, start, new, ratio, mu_changed, names):
     go = (comb < RESTART_ETA * c["comb"]) & ~mu_changed  # a new penalty restarts too
     alpha = (1.0 + jnp.sqrt(1.0 + 4.0 * c["alpha"] ** 2)) / 2.0
     beta = (c["alpha"] - 1.0) / alpha
-    out = {"h" + n: c["h" + n] for n in _SPLITS}
+    out = {}
     for n in names:
         scale = ratio if n[0] == "y" else 1.0
         ahead = new[n] + beta * (new[n] - c[n])

@@ -30,6 +30,7 @@ backprojection on real captures after its 200 iterations.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
@@ -229,11 +230,15 @@ def admm_init(problem: WienerPriorProblem, u0, mu, accelerate: bool = False):
     """ADMM's state for ``J`` (splits ``z₁ = u`` for the separable priors, ``z₂ = ∇u`` for
     TV); with ``accelerate``, also the extrapolated splits the next step starts from
     (``"h"`` + name, for the splits :func:`_moving_splits`), the momentum ``alpha`` and the
-    last combined residual ``comb``."""
+    last combined residual ``comb``.
+
+    ``z₁`` lives on the padded grid and its scaled dual ``y₁`` on the volume only: in the pad
+    the split is free (``z₁ = u``), so its dual stays exactly zero there."""
     z2 = circular_gradient(u0)
-    c = {"u": u0, "z1": u0, "y1": jnp.zeros_like(u0), "z2": z2, "y2": jnp.zeros_like(z2),
-         "res": jnp.asarray(jnp.inf, u0.dtype), "mu": jnp.asarray(mu, u0.dtype),
-         "obj": jnp.asarray(jnp.nan, u0.dtype), "k": jnp.asarray(0)}
+    c = {"u": u0, "z1": u0, "y1": jnp.zeros(problem.vol_shape, u0.dtype), "z2": z2,
+         "y2": jnp.zeros_like(z2), "res": jnp.asarray(jnp.inf, u0.dtype),
+         "mu": jnp.asarray(mu, u0.dtype), "obj": jnp.asarray(jnp.nan, u0.dtype),
+         "k": jnp.asarray(0)}
     if accelerate:
         c.update({"h" + n: c[n] for n in _moving_splits(problem)})
         c.update(alpha=jnp.asarray(1.0, u0.dtype), comb=jnp.asarray(jnp.inf, u0.dtype))
@@ -258,13 +263,15 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0,
     combined primal–dual residual stops falling (by :data:`RESTART_ETA`). The stopping rule
     still compares consecutive iterates, not the extrapolated points."""
     tv, seps = split_prior(problem.prior)
-    vol, inner = volume_masks(problem.fft_shape, problem.vol_shape)
     lam, mu = problem.lam, c["mu"]
     f = problem.fft_shape
     K = problem.kernel_hat
+    on_vol = problem.volume
     moving = _moving_splits(problem)
     start = {n: c["h" + n] if accelerate and n in moving else c[n] for n in _SPLITS}
-    r = start["z1"] - start["y1"]
+    # the separable split's work is on the volume (a few % of the padded grid): in the pad
+    # z₁ = u and y₁ = 0, so r = z₁ − y₁ differs from z₁ on the volume only
+    r = _on_volume(start["z1"], on_vol(start["z1"]) - start["y1"])
     den = jnp.abs(K) ** 2 / lam + 1.0 + mu
     if tv is not None:
         r = r + circular_gradient_t(start["z2"] - start["y2"])
@@ -272,10 +279,14 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0,
     uh = (jnp.conj(K) * problem.b_hat / lam + mu * jnp.fft.rfftn(r)) / den
     u = jnp.fft.irfftn(uh, s=f)
     # over-relaxation (Boyd et al. §3.4.3): the z- and dual updates see α·u + (1 − α)·z_prev
-    ur = relax * u + (1.0 - relax) * start["z1"]
-    v1 = ur + start["y1"]
-    z1 = v1 if seps is None else jnp.where(vol, seps.prox(v1, 1.0 / mu), v1)
+    ur = u if relax == 1.0 else relax * u + (1.0 - relax) * start["z1"]
+    ur_vol = on_vol(ur)
+    v1 = ur_vol + start["y1"]
+    z1_vol = v1 if seps is None else seps.prox(v1, 1.0 / mu)
+    z1 = _on_volume(ur, z1_vol)
+    y1 = start["y1"] + ur_vol - z1_vol
     if tv is not None:
+        _, inner = volume_masks(f, problem.vol_shape)
         gu = circular_gradient(u)
         gr = relax * gu + (1.0 - relax) * start["z2"]
         v2 = gr + start["y2"]
@@ -290,17 +301,16 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0,
         split2 = jnp.linalg.norm(jnp.where(inner, gu - z2, 0.0))
     else:
         z2, y2, split2 = start["z2"], start["y2"], 0.0
-    y1 = start["y1"] + ur - z1
     # stop when the image stops changing and the splits agree with it (relative, on the volume)
-    nz = jnp.maximum(jnp.linalg.norm(jnp.where(vol, z1, 0.0)), jnp.finfo(u.dtype).tiny)
-    change = jnp.linalg.norm(jnp.where(vol, z1 - c["z1"], 0.0)) / nz
-    split = jnp.sqrt(jnp.sum(jnp.where(vol, u - z1, 0.0) ** 2) + split2 ** 2) / nz
+    nz = jnp.maximum(jnp.linalg.norm(z1_vol), jnp.finfo(u.dtype).tiny)
+    change = jnp.linalg.norm(z1_vol - on_vol(c["z1"])) / nz
+    split = jnp.sqrt(jnp.sum((on_vol(u) - z1_vol) ** 2) + split2 ** 2) / nz
     res = jnp.maximum(change, split)
-    # the objective: the data term at u by Parseval on the coefficients at hand, the prior at
-    # the feasible split (no extra FFT)
+    # the objective: the data term and ½‖u‖² by Parseval on the coefficients at hand, the
+    # prior at the feasible split (no extra FFT)
     w = _rfft_weights(f, u.dtype)
-    data = 0.5 * jnp.sum(w * jnp.abs(K * uh - problem.b_hat) ** 2) / lam + 0.5 * jnp.vdot(u, u)
-    obj = data if problem.prior is None else data + problem.prior.value(problem.volume(z1))
+    data = 0.5 * jnp.sum(w * (jnp.abs(K * uh - problem.b_hat) ** 2 / lam + jnp.abs(uh) ** 2))
+    obj = data if problem.prior is None else data + problem.prior.value(z1_vol)
     new_mu = mu
     if adapt:  # Boyd et al. §3.4.1 on the split residual against the change, every 10th step
         go = (c["k"] % 10 == 9) & (c["k"] < 500)
@@ -313,6 +323,11 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0,
         out.update(_momentum(c, start, {"z1": z1, "y1": y1, "z2": z2, "y2": y2}, ratio,
                              mu != new_mu, moving))
     return out
+
+
+def _on_volume(a, v):
+    """``a`` with its volume (at the padded grid's origin) replaced by ``v``."""
+    return jax.lax.dynamic_update_slice(a, v.astype(a.dtype), (0, 0, 0))
 
 
 def _momentum(c, start, new, ratio, mu_changed, names):

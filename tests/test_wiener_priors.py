@@ -117,6 +117,25 @@ def test_nonneg_solution_satisfies_kkt(relax, accelerate):
     assert int(jnp.sum(~free)) > 0  # the constraint is active somewhere
 
 
+@pytest.mark.float64
+@pytest.mark.parametrize("weights", [{"nonneg": True, "l1": 0.05},
+                                     {"nonneg": True, "tv": 0.1}])
+def test_admm_step_carries_the_objective_and_a_volume_dual(weights):
+    from nlosjax.wiener_priors import admm_init, admm_step
+
+    _, _, p = _problem(make_prior(**weights))
+    c = admm_init(p, p.wiener(), 100.0, accelerate=True)
+    assert c["y1"].shape == p.vol_shape  # the dual of the free pad is zero: not stored
+    for _ in range(4):
+        c = admm_step(p, c, adapt=False, accelerate=True)
+    # the step's objective (data term and ½‖u‖² by Parseval, prior at the feasible split)
+    ref = p.data_term(c["u"]) + p.prior.value(p.volume(c["z1"]))
+    assert abs(float(c["obj"]) - float(ref)) < 1e-10 * abs(float(ref))
+    # in the pad the split is free: z₁ = u there
+    pad = jnp.ones(p.fft_shape, bool).at[:8, :9, :7].set(False)
+    assert float(jnp.max(jnp.abs(jnp.where(pad, c["z1"] - c["u"], 0.0)))) == 0.0
+
+
 def test_converged_flag_is_honest():
     _, _, p = _problem(make_prior(nonneg=True), dtype=jnp.float32)
     sol = solve(ADMM(rtol=1e-7, max_steps=3), p, p.wiener())

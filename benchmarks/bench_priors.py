@@ -2,9 +2,10 @@
 
 1. Noisy simulations (the procedural S and the bunny mesh; confocal 32² and 5-D 8²×8² scans;
    10⁴, 10⁵, 10⁶ photons): MIP depth RMSE, IoU and time of gram-wiener, gram-cg and the priors
-   with their defaults (gram-admm, gram-fista), against one voxel-driven backprojection of the
-   same capture; and the Tikhonov weight's rule (GCV) against the supervised optimum of a
-   λ sweep of gram-admm (ratio printed).
+   with their defaults (gram-admm, gram-fista; gram-admm also with GCV's λ alone), against one
+   voxel-driven backprojection of the same capture; and the Tikhonov weight's rules (the
+   default ``snr="auto"`` and GCV's) against the supervised optimum of a λ sweep of
+   gram-admm (ratios printed).
 2. Real confocal data (data_s_u.mat with the reference preprocessing, toy_transient.mat): time,
    iterations and the cost of one iteration against one backprojection for no prior, each
    prior alone and all together; MIP images written to ``--out``.
@@ -92,7 +93,7 @@ def _timed(meas, grid, method, **opts):
 
 
 def simulations(quick):
-    lam_ratios = []
+    lam_ratios = {}
     for kind in ("confocal", "5d"):
         scan, t, grid = _setup(kind, quick)
         for name in ("S", "bunny"):
@@ -114,32 +115,41 @@ def simulations(quick):
                 for label, method, opts in (("gram-wiener", "gram-wiener", {}),
                                             ("gram-cg", "gram-cg", {}),
                                             ("gram-admm", "gram-admm", {}),
+                                            ("admm snr=gcv", "gram-admm", {"snr": "gcv"}),
                                             ("gram-fista", "gram-fista", {})):
                     r, dt = _timed(meas, grid, method, **opts)
                     r.info["time_apply_s"] = dt
                     s = metrics.score(np.asarray(r.albedo, np.float64), grid, gt_depth, mask)
                     print(row(label, r, bp_s, s), flush=True)
-                    if method == "gram-admm":
-                        lam = r.info["lambda"]
+                    if label == "gram-admm":
+                        gcv, auto = r.info["lambda_gcv"], r.info["lambda"]
+                        print(f"    snr='auto': λ = {auto / gcv:.3g} × GCV's "
+                              f"(set by {r.info['lambda_set_by']})")
                 # the supervised optimum of the Tikhonov weight (ground truth in hand)
-                best = None
-                for f in (0.1, 0.3, 1.0, 3.0, 10.0, 30.0):
-                    r, _ = _timed(meas, grid, "gram-admm", snr=1.0 / (lam * f))
+                sweep = []
+                for f in (0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0):
+                    r, _ = _timed(meas, grid, "gram-admm", snr=1.0 / (gcv * f))
                     s = metrics.score(np.asarray(r.albedo, np.float64), grid, gt_depth, mask)
-                    key = (s["iou"], -s["depth_rmse"])
-                    print(f"    λ = {lam * f:.2e} (×{f:<4}) rmse {s['depth_rmse'] * 1e3:6.2f} "
+                    print(f"    λ = {gcv * f:.2e} (×{f:<5}) rmse {s['depth_rmse'] * 1e3:6.2f} "
                           f"IoU {s['iou']:.3f}")
-                    if best is None or key > best[0]:
-                        best = (key, f)
-                lam_ratios.append(best[1])
-                print(f"  supervised optimum λ = {best[1]}× GCV's")
-    if lam_ratios:
-        r = np.array(lam_ratios)
-        print(f"\nGCV λ / supervised optimum: within 3× in {np.sum((r >= 1 / 3) & (r <= 3))} "
-              f"of {len(r)} cases (optimum / GCV: {sorted(r.tolist())})")
+                    sweep.append((s["iou"], -s["depth_rmse"], f))
+                best = max(sweep)[2]
+                top = max(v[0] for v in sweep)
+                plateau = [f for iou, _, f in sweep if iou >= top - 0.005]
+                rules = {"gcv": 1.0, "auto": auto / gcv}
+                for name, f in rules.items():
+                    near = any(p / 3 <= f <= p * 3 for p in plateau)
+                    lam_ratios.setdefault(name, []).append((best / f, near))
+                print(f"  supervised optimum λ = {best}× GCV's (plateau within 0.005 IoU: "
+                      f"{plateau}); snr='auto' {auto / gcv:.3g}×")
+    for name, v in lam_ratios.items():
+        r = np.array([x for x, _ in v])
+        print(f"\n{name}: λ within 3× of the supervised optimum in "
+              f"{int(np.sum((r >= 1 / 3) & (r <= 3)))} of {len(r)} cases, of its plateau in "
+              f"{sum(n for _, n in v)} (optimum / rule: {sorted(np.round(r, 3).tolist())})")
 
 
-def real(quick, out):
+def real(quick, out, only=None):
     from nlosjax.io.stanford import LCT_REFERENCE, read_stanford_lct
 
     cases = []
@@ -154,6 +164,8 @@ def real(quick, out):
 
         cases.append(("toy", read_conv_nlos(toy), paper_grid(toy)))
     for name, m, grid in cases:
+        if only is not None and name not in only:
+            continue
         nj.backproject(m, grid).block_until_ready()
         t0 = time.perf_counter()
         nj.backproject(m, grid).block_until_ready()
@@ -190,12 +202,14 @@ def main():
     ap.add_argument("--out", type=Path, default=None, help="folder for MIP images")
     ap.add_argument("--skip-real", action="store_true")
     ap.add_argument("--skip-sim", action="store_true")
+    ap.add_argument("--only", nargs="+", default=None, choices=("data_s_u", "toy"),
+                    help="the real captures to run (default: both)")
     args = ap.parse_args()
     print(f"machine: {describe()}")
     if not args.skip_sim:
         simulations(args.quick)
     if not args.skip_real:
-        real(args.quick, args.out)
+        real(args.quick, args.out, args.only)
 
 
 if __name__ == "__main__":

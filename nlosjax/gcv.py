@@ -13,7 +13,8 @@ import numpy as np
 
 from .gram import GramOperator
 
-__all__ = ["gcv_wiener", "choose_wiener_lambda"]
+__all__ = ["gcv_wiener", "choose_wiener_lambda", "noise_risk", "choose_prior_lambda",
+           "poisson_noise_probe", "is_count_data"]
 
 
 def gcv_wiener(G: GramOperator, b, lams, *, bins: int | None = 4096):
@@ -86,3 +87,108 @@ def choose_wiener_lambda(G: GramOperator, b, lams=None):
     lams = jnp.logspace(-8, 0, 33) if lams is None else jnp.asarray(lams)
     scores = gcv_wiener(G, b, lams)
     return lams[jnp.argmin(scores)], scores
+
+
+# -- the photon noise's rule (gram-fista / gram-admm's snr="auto") ----------------------------
+def is_count_data(data) -> bool:
+    """Whether ``data`` look like photon counts (finite, ≥ 0, integer-valued): what the
+    Poisson noise rule (:func:`choose_prior_lambda`) assumes. On the host."""
+    a = np.asarray(data)
+    if a.size == 0 or not np.issubdtype(a.dtype, np.number):
+        return False
+    if np.issubdtype(a.dtype, np.integer):
+        return bool(np.all(a >= 0))
+    return bool(np.all(np.isfinite(a)) and np.all(a >= 0) and np.all(a == np.round(a)))
+
+
+def poisson_noise_probe(data, seed: int = 0):
+    """``s·√max(y, 0)`` with fixed random signs ``s = ±1``: transients whose backprojection
+    has, in expectation, the power spectrum of the backprojected photon noise (Poisson counts
+    ``y`` have variance ``y``; independent signs keep only each bin's own variance). Pure
+    (the same signs every call)."""
+    s = jax.random.rademacher(jax.random.PRNGKey(seed), data.shape, data.dtype)
+    return s * jnp.sqrt(jnp.maximum(data, 0))
+
+
+def noise_risk(G: GramOperator, b, noise, lams, *, boundary: str = "edge", taper: float = 0.5,
+               bins: int | None = 4096):
+    """The expected squared error of the Wiener solution under the photon noise, estimated
+    for each ``λ`` in ``lams`` up to a constant that does not depend on ``λ``.
+
+    With ``t = |f̂|²/max|f̂|²`` and ``P``, ``N`` the powers of the (extended, as the solve
+    extends it: ``boundary``, ``taper``) backprojection ``b`` and of the backprojected noise
+    ``noise`` (:func:`poisson_noise_probe`'s backprojection) at one frequency, the Wiener
+    estimate ``x̂ = f̂* b̂/(|f̂|² + λ max|f̂|²)`` errs by its bias ``λ/(t + λ)·ρ̂`` and its noise
+    ``f̂* n̂/(…)``; with ``(P − N)/(t max|f̂|²)`` the unbiased estimate of ``|ρ̂|²``::
+
+        R(λ) = Σ (λ/(t + λ))² (P − N)/t + t N/(t + λ)²          (÷ max|f̂|²)
+             = Σ 2N/(t + λ) − (t + 2λ)/(t + λ)² P + const
+
+    (the second form drops the λ-free ``Σ (P − N)/t``, which is enormous where ``t`` is
+    tiny: in it, those frequencies weigh ``P`` and ``N`` and stay finite); its expectation is
+    ``max|f̂|²·N_fft·E‖x̂_λ − ρ‖²`` plus that constant where the circulant model is exact
+    (tested). It is the photon
+    noise's risk in the reconstruction's domain, not the data's: unlike GCV (whose λ on the
+    simulations of ``benchmarks/bench_priors.py`` does not move between 10⁴ and 10⁶ photons:
+    the Gram model's own misfit sets it) it grows as the photons fall. Frequencies pooled
+    into ``bins`` classes of ``t`` as in :func:`gcv_wiener` (``None``: exact sums).
+
+    Parameters
+    ----------
+    G : GramOperator
+    b, noise : (n_x, n_y, n_z) arrays
+        The backprojection, and the backprojection of :func:`poisson_noise_probe`.
+    lams : (n_λ,) array
+        Relative regularisation weights.
+
+    Returns
+    -------
+    (n_λ,) array
+    """
+    return _noise_risk(G, b, noise, jnp.asarray(lams), boundary, float(taper), bins)
+
+
+@eqx.filter_jit
+def _noise_risk(G, b, noise, lams, boundary, taper, bins):
+    k2 = jnp.abs(G.spectrum()) ** 2
+    t = k2 / jnp.max(k2)
+    p = jnp.abs(jnp.fft.rfftn(G.extend(b.astype(t.dtype), boundary, taper))) ** 2
+    q = jnp.abs(jnp.fft.rfftn(G.extend(noise.astype(t.dtype), boundary, taper))) ** 2
+    f_last = G.fft_shape[2]
+    w = jnp.broadcast_to(jnp.ones(k2.shape[-1], k2.dtype).at[1:(f_last + 1) // 2].set(2.0),
+                         k2.shape)
+    if bins is None:
+        t_p = t_q = t.ravel()
+        P, Q = (w * p).ravel(), (w * q).ravel()
+    else:
+        lt = jnp.log10(jnp.maximum(t, 1e-16))
+        idx = jnp.clip(jnp.floor((lt + 16.0) / 16.0 * bins), 0, bins - 1).astype(jnp.int32)
+        idx = idx.ravel()
+
+        def pool(v):
+            return jax.ops.segment_sum(v.ravel(), idx, num_segments=bins)
+
+        # each power keeps its own weighted mean t per class (first-order exact, as GCV's)
+        P, Q = pool(w * p), pool(w * q)
+        tiny = jnp.finfo(P.dtype).tiny
+        t_p = pool(w * p * t) / jnp.maximum(P, tiny)
+        t_q = pool(w * q * t) / jnp.maximum(Q, tiny)
+
+    def one(lam):
+        return jnp.sum(2 * Q / (t_q + lam)) - jnp.sum((t_p + 2 * lam) / (t_p + lam) ** 2 * P)
+
+    return jax.lax.map(one, lams)
+
+
+def choose_prior_lambda(G: GramOperator, b, noise, *, boundary: str = "edge",
+                        taper: float = 0.5, gcv_scale: float = 1.0, lams=None):
+    """``(λ, λ_gcv, λ_noise)``: the priors' Tikhonov weight of ``snr="auto"``, the larger of
+    ``gcv_scale`` × GCV's λ (:func:`choose_wiener_lambda`: the Gram model's misfit) and the
+    λ of ``lams`` (default 10⁻⁸ … 10⁰, 33 values) that minimises :func:`noise_risk` (the
+    photon noise). Each rule alone misses what the other sees: GCV is blind to the photon
+    budget, the risk to the model's misfit (on well-lit captures its minimum is the ladder's
+    lowest rung)."""
+    lams = jnp.logspace(-8, 0, 33) if lams is None else jnp.asarray(lams)
+    lam_gcv = choose_wiener_lambda(G, b, lams)[0] * gcv_scale
+    lam_noise = lams[jnp.argmin(noise_risk(G, b, noise, lams, boundary=boundary, taper=taper))]
+    return jnp.maximum(lam_gcv, lam_noise), lam_gcv, lam_noise

@@ -196,14 +196,24 @@ def _apply_gram_cg(cfg, arrays, data, t0, scan_arrays):
 
 
 def _apply_gram_prior(cfg, arrays, data, t0, scan_arrays):
-    from .regularized import solve_prior_problem
+    from .regularized import auto_lambda, solve_prior_problem
 
     kind, bcfg, prior, solver, rule, factor, boundary, taper, warm = cfg
     G, b = _gram_rhs(kind, bcfg, arrays, data, t0, scan_arrays)
-    lam = _lambda(rule, G, b, arrays) * factor
+    aux = {}
+    if rule == "auto":  # snr="auto": the photon noise's λ beside GCV's, on each capture
+        from .gcv import poisson_noise_probe
+
+        probe = poisson_noise_probe(jax.lax.stop_gradient(data))
+        noise = _backprojection(kind, bcfg, arrays, probe, t0, scan_arrays)
+        lam, aux["lambda_gcv"], aux["lambda_noise"], aux["counts"] = auto_lambda(
+            G, b, noise.astype(b.dtype), data, boundary=boundary, taper=taper,
+            gcv_scale=factor)
+    else:
+        lam = _lambda(rule, G, b, arrays) * factor
     x, sol = solve_prior_problem(G, b, lam, prior, solver, boundary=boundary, taper=taper,
                                  warm_start=warm)
-    return x, {"lambda": lam, "solution": sol}
+    return x, {"lambda": lam, "solution": sol, **aux}
 
 
 def _apply_lct(cfg, arrays, data, t0, scan_arrays):
@@ -578,6 +588,34 @@ def _plan_lambda(G, kind, bcfg, meas, opts, arrays, info, lambda_rule) -> str:
     return "fixed"
 
 
+def _plan_auto_lambda(G, kind, bcfg, meas, opts, arrays, info, lambda_rule, factor):
+    """``(rule, factor)`` of the priors' ``snr="auto"`` for the apply: ``"auto"`` (GCV's and
+    the photon noise's λ on each capture, inside the apply) or, with ``lambda_rule="plan"``,
+    ``"fixed"`` (both once on the planning capture; the λ stored in ``arrays``, factor 1)."""
+    from .deconv import lambda_info
+    from .gcv import poisson_noise_probe
+    from .regularized import AUTO_RULE, auto_lambda, auto_lambda_info
+
+    if lambda_rule not in (None, "apply", "plan"):
+        raise ValueError(f"lambda_rule: expected 'apply' or 'plan', got {lambda_rule!r}")
+    scale = "" if factor == 1.0 else f" (gcv_scale {factor:g})"
+    if lambda_rule != "plan":
+        info["lambda_rule"] = AUTO_RULE + scale + "; on each capture, inside the apply"
+        return "auto", factor
+
+    def fixed(arrays, data, t0, scan_arrays):
+        G, b = _gram_rhs(kind, bcfg, arrays, data, t0, scan_arrays)
+        noise = _backprojection(kind, bcfg, arrays, poisson_noise_probe(data), t0, scan_arrays)
+        return auto_lambda(G, b, noise.astype(b.dtype), data, boundary=opts["boundary"],
+                           taper=float(opts["taper"]), gcv_scale=factor)
+
+    lam, *parts = jax.jit(fixed)(arrays, meas.data, meas.time.t0, _scan_arrays(meas.scan))
+    arrays["lam"] = jnp.asarray(lam, G.kernel_hat.real.dtype)
+    info["lambda_rule"] = AUTO_RULE + scale + "; on the planning capture, fixed"
+    info.update(lambda_info(G, float(lam)), **auto_lambda_info(lam, *parts))
+    return "fixed", 1.0
+
+
 def _is_gcv(snr) -> bool:
     return isinstance(snr, str) and snr == "gcv"
 
@@ -694,11 +732,18 @@ def _plan_gram_cg(kind, bcfg, meas, grid, opts, arrays, info):
 
 
 def _plan_gram_prior(method, kind, bcfg, meas, grid, opts, arrays, info, lambda_rule):
-    from .regularized import lambda_factor, prior_solver, weights_of
+    from .regularized import check_snr, is_auto, lambda_factor, prior_solver, weights_of
 
     prior, solver = prior_solver(method, opts)
     G = _plan_kernel(meas, grid, opts, arrays, info)
-    rule = _plan_lambda(G, kind, bcfg, meas, opts, arrays, info, lambda_rule)
+    factor = lambda_factor(opts)
+    if is_auto(check_snr(opts["snr"])):
+        rule, factor = _plan_auto_lambda(G, kind, bcfg, meas, opts, arrays, info, lambda_rule,
+                                         factor)
+    else:
+        rule = _plan_lambda(G, kind, bcfg, meas, opts, arrays, info, lambda_rule)
+        if factor != 1.0:
+            info["lambda_rule"] = f"{factor:g} × " + info["lambda_rule"]
     info["weights"] = weights_of(opts)
     how = ""
     if getattr(solver, "accelerate", False):
@@ -711,9 +756,6 @@ def _plan_gram_prior(method, kind, bcfg, meas, grid, opts, arrays, info, lambda_
                       f"the solution (implicit: the root of the proximal-gradient map's "
                       f"preconditioned residual)")
     info["differentiable"] = True
-    factor = lambda_factor(opts)
-    if factor != 1.0:
-        info["lambda_rule"] = f"{factor:g} × " + info["lambda_rule"]
     return (kind, bcfg, prior, solver, rule, factor, opts["boundary"], float(opts["taper"]),
             opts["warm_start"])
 
@@ -935,8 +977,14 @@ def _host_values(p: Plan, aux: dict) -> dict:
         out.update(lambda_info(p._arrays["G"], float(aux["lambda"])))
     if "solution" in aux:  # the iterative priors: their Solution, less its value
         out.update(_sol_info(aux["solution"]))
+    if "lambda_noise" in aux:  # the priors' snr="auto"
+        from .regularized import auto_lambda_info
+
+        out.update(auto_lambda_info(aux["lambda"], aux["lambda_gcv"], aux["lambda_noise"],
+                                    aux["counts"]))
     solver = {k: v for k, v in aux.items()
-              if k not in ("lambda", "warm_start_lambda", "solution")}
+              if k not in ("lambda", "warm_start_lambda", "solution", "lambda_gcv",
+                           "lambda_noise", "counts")}
     if solver:
         out.update(_info(solver))
     if "warm_start_lambda" in aux:

@@ -229,41 +229,103 @@ def admm_acceleration(opts) -> tuple[bool, float]:
     return bool(accelerate), relax
 
 
+def is_auto(snr) -> bool:
+    """Whether ``snr`` asks for the priors' own rule (``"auto"``, the default)."""
+    return isinstance(snr, str) and snr == "auto"
+
+
+def check_snr(snr):
+    """``snr`` of gram-fista / gram-admm: ``"auto"``, ``"gcv"`` or a positive number."""
+    if isinstance(snr, str) and snr not in ("auto", "gcv"):
+        raise ValueError(f"snr: expected 'auto', 'gcv' or a positive number, got {snr!r}")
+    if not isinstance(snr, str):
+        _check_positive("snr", snr)
+    return snr
+
+
 def lambda_factor(opts) -> float:
-    """The factor on the λ that ``snr``'s rule gives: ``gcv_scale`` with ``snr="gcv"``, else 1
+    """The factor on GCV's λ: ``gcv_scale`` with ``snr="gcv"`` or ``"auto"``, else 1
     (``λ = 1/snr`` exactly)."""
-    if not (isinstance(opts["snr"], str) and opts["snr"] == "gcv"):
+    if not (isinstance(opts["snr"], str) and opts["snr"] in ("gcv", "auto")):
         return 1.0
     return _check_positive("gcv_scale", opts["gcv_scale"])
+
+
+#: What ``info["lambda_rule"]`` says of ``snr="auto"``.
+AUTO_RULE = ("auto: the larger of gcv_scale × GCV's lambda (the Gram model's misfit) and the "
+             "lambda that minimises the Wiener solution's estimated error under the capture's "
+             "photon noise (nlosjax.gcv.noise_risk: one more backprojection, of ±sqrt(counts)); "
+             "GCV's alone where the data are not photon counts (integers >= 0)")
+
+
+def auto_lambda_info(lam, lam_gcv, lam_noise, counts) -> dict:
+    """``info`` entries of ``snr="auto"``'s choice (host values)."""
+    lam, lam_gcv, lam_noise, counts = float(lam), float(lam_gcv), float(lam_noise), bool(counts)
+    if not counts:
+        by = "gcv (the data are not photon counts)"
+    else:
+        by = "the photon noise" if lam_noise > lam_gcv else "gcv"
+    return {"lambda_gcv": lam_gcv, "lambda_noise": lam_noise if counts else None,
+            "lambda_set_by": by}
+
+
+def auto_lambda(G: GramOperator, b, noise, data, *, boundary, taper, gcv_scale):
+    """``(λ, λ_gcv, λ_noise, counts)`` of ``snr="auto"`` (pure, not differentiated: λ is
+    piecewise constant in the data): :func:`nlosjax.gcv.choose_prior_lambda` where ``data``
+    are photon counts (integers ≥ 0, decided inside the program, so a plan serves both
+    kinds of capture), GCV's λ times ``gcv_scale`` elsewhere. ``noise``: the
+    backprojection of :func:`nlosjax.gcv.poisson_noise_probe` of ``data``."""
+    from .gcv import choose_prior_lambda
+
+    b, noise, data = (jax.lax.stop_gradient(v) for v in (b, noise, data))
+    lam, lam_gcv, lam_noise = choose_prior_lambda(G, b, noise, boundary=boundary, taper=taper,
+                                                  gcv_scale=gcv_scale)
+    counts = jnp.all((data >= 0) & (data == jnp.round(data)))
+    return jax.lax.stop_gradient(jnp.where(counts, lam, lam_gcv)), lam_gcv, lam_noise, counts
 
 
 def weights_of(opts) -> dict:
     """What ``info["weights"]`` says of the priors' weights (``opts``: the method's options)."""
     return {"nonneg": bool(opts["nonneg"]), "l1": float(opts["l1"]), "tv": float(opts["tv"]),
             "gcv_scale": lambda_factor(opts),
-            "why": "the Tikhonov weight lambda: gcv_scale x GCV's lambda on the "
-                   "backprojection (snr='gcv', gram-wiener's rule) or 1/snr; "
-                   "l1 and tv as given, relative to the unit Tikhonov term at the Wiener "
-                   "solution's peak (nlosjax.wiener_priors)"}
+            "why": "the Tikhonov weight lambda by snr's rule (info['lambda_rule']): 'auto', "
+                   "the larger of gcv_scale x GCV's lambda and the photon noise's, 'gcv' "
+                   "(gram-wiener's rule) or 1/snr; l1 and tv as given, relative to the unit "
+                   "Tikhonov term at the Wiener solution's peak (nlosjax.wiener_priors)"}
 
 
 def _gram_regularised(method, meas, grid, opts, timer, operators):
+    from .gcv import poisson_noise_probe
+
     prior, solver = prior_solver(method, opts)
     b, path, k = gram_stages(meas, grid, opts, timer, operators)
     G = k.operator(grid, dtype=b.dtype)
     b = b.astype(G.kernel_hat.real.dtype)
-    snr = opts["snr"]
-    lam = wiener_lambda(G, b, snr, timer) * lambda_factor(opts)
+    snr = check_snr(opts["snr"])
+    extra = {}
+    if is_auto(snr):
+        data = jnp.asarray(meas.data)
+        noise = timer("noise_backprojection", operators.backproject,
+                      meas.with_data(poisson_noise_probe(data.astype(b.dtype))), grid,
+                      falloff=opts.falloff, interp=opts.interp, pair_chunk=opts.pair_chunk)
+        lam, *parts = timer("lambda", auto_lambda, G, b, noise.astype(b.dtype), data,
+                            boundary=opts["boundary"], taper=float(opts["taper"]),
+                            gcv_scale=lambda_factor(opts))
+        extra = auto_lambda_info(lam, *parts)
+        rule = AUTO_RULE
+    else:
+        lam = wiener_lambda(G, b, snr, timer) * lambda_factor(opts)
+        rule = "gcv on the backprojection" if isinstance(snr, str) else "1/snr"
+        if lambda_factor(opts) != 1.0:
+            rule = f"{lambda_factor(opts):g} × {rule}"
     x, sol = timer("deconvolution", _solve_prior_problem, G, b, lam, prior, solver,
                    boundary=opts["boundary"], taper=float(opts["taper"]),
                    warm_start=opts["warm_start"])
     info = _sol_info(sol)
     info["time_per_iteration_s"] = timer.times["time_deconvolution_s"] / max(info["iterations"], 1)
-    rule = "gcv on the backprojection" if isinstance(snr, str) else "1/snr"
-    if lambda_factor(opts) != 1.0:
-        rule = f"{lambda_factor(opts):g} × {rule}"
     return x, {"options": opts, "backprojection": path, "kernel": k.method,
-               "lambda": float(lam), "lambda_rule": rule, "weights": weights_of(opts), **info}
+               "lambda": float(lam), "lambda_rule": rule, **extra, "weights": weights_of(opts),
+               **info}
 
 
 _PRIOR_DOC = """
@@ -275,8 +337,11 @@ _PRIOR_DOC = """
     on the padded grid, ``u`` the albedo times the Gram's depth weight (the priors act on it
     inside the volume; the pad is free).
 
-    ``λ`` is ``gcv_scale`` (default 1, :data:`GCV_SCALE`) times GCV's λ on the
-    backprojection (``snr="gcv"``), or ``1/snr`` for a number; ``l1`` and ``tv`` are
+    ``λ`` (``snr="auto"``, the default) is the larger of ``gcv_scale`` (default 1,
+    :data:`GCV_SCALE`) times GCV's λ on the backprojection and the λ that minimises the
+    Wiener solution's estimated error under the capture's photon noise
+    (:func:`nlosjax.gcv.noise_risk`; GCV's alone where the data are not counts); ``"gcv"``
+    takes GCV's alone, a number ``λ = 1/snr``; ``l1`` and ``tv`` are
     relative to the unit Tikhonov term at the Wiener solution's peak, so one weight means one
     thing in FISTA and ADMM and on any capture. Without priors (or where they are inactive)
     the solution is the Wiener solution at that λ; from there (``warm_start="wiener"``) the
@@ -306,7 +371,7 @@ class PriorOptions(GramOptions, PriorTerms):
     ``max_steps``)."""
 
     warm_start: Literal["wiener"] | None = "wiener"
-    snr: ExtendedFloat | Literal["gcv"] = "gcv"
+    snr: ExtendedFloat | Literal["auto", "gcv"] = "auto"
     gcv_scale: float = GCV_SCALE
     boundary: Literal["edge", "reflect", "zero"] = "edge"
     taper: float = 0.5

@@ -226,9 +226,10 @@ def _check_fit(fit):
 
 
 def _fixed_lambda_plan(plan_fn, m, options, p):
-    """``p`` with gram-wiener's per-capture GCV λ frozen at this capture's value: the focus
-    must not jump where GCV's choice moves to the next rung of its ladder."""
-    if "snr" in options or p.options.get("snr", None) != "gcv":
+    """``p`` with its per-capture λ (gram-wiener's GCV, the priors' ``"auto"``) frozen at this
+    capture's value: the focus must not jump where the choice moves to the next rung of its
+    ladder (nor where the resampled transients stop being integer counts)."""
+    if "snr" in options or p.options.get("snr", None) not in ("gcv", "auto"):
         return p, None
     _, aux = p.apply_with_info(m.data, m.time.t0, m.scan)
     if "lambda" not in aux:

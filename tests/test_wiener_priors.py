@@ -211,8 +211,34 @@ def test_default_priors_help_and_say_what_they_chose():
     assert r.info["converged"], r.info["message"]
     assert s["iou"] >= w["iou"] + 0.02, (s, w)
     assert s["depth_rmse"] <= w["depth_rmse"] * 1.05 + 1e-9
-    assert r.info["lambda_rule"].startswith("gcv")
+    assert r.info["lambda_rule"].startswith("auto")
+    assert r.info["lambda"] == max(r.info["lambda_gcv"], r.info["lambda_noise"])
+    assert r.info["lambda_set_by"] in ("gcv", "the photon noise")
     assert r.info["weights"]["nonneg"] is True and "why" in r.info["weights"]
+
+
+def test_auto_weight_within_3x_of_the_supervised_optimum():
+    # few photons: GCV's λ does not move with the photon budget, the supervised optimum does
+    m, grid, gt = _s_capture(1e3)
+    r = nj.reconstruct(m, grid, method="gram-admm")
+    assert r.info["lambda_set_by"] == "the photon noise", r.info
+    gcv = r.info["lambda_gcv"]
+    factors = np.array([1.0, 3.0, 10.0, 30.0, 100.0])
+    ious = np.array([_score(nj.reconstruct(m, grid, method="gram-admm", snr=1.0 / (gcv * f)),
+                            grid, gt)["iou"] for f in factors])
+    # the optimum's plateau: the sweep's λ within 0.005 IoU of its best
+    plateau = gcv * factors[ious >= ious.max() - 0.005]
+    assert np.any((plateau / 3 <= r.info["lambda"]) & (r.info["lambda"] <= plateau * 3)), \
+        (r.info["lambda"], gcv, ious)
+    s = _score(r, grid, gt)
+    assert s["iou"] >= ious[0] + 0.05, (s, ious)  # over GCV's λ alone (snr="gcv")
+
+
+def test_auto_weight_takes_gcv_where_the_data_are_not_counts():
+    m, grid, _ = _s_capture(1e4)
+    r = nj.reconstruct(m.with_data(np.asarray(m.data) * 0.5), grid, method="gram-admm")
+    assert r.info["lambda_set_by"].startswith("gcv (the data are not photon counts)")
+    assert r.info["lambda"] == r.info["lambda_gcv"] and r.info["lambda_noise"] is None
 
 
 def test_admm_auto_takes_momentum_without_tv_and_over_relaxation_with_it():

@@ -174,6 +174,20 @@ def _gram_rhs(kind, bcfg, arrays, data, t0, scan_arrays):
     return G, b.astype(G.kernel_hat.real.dtype)
 
 
+def _gram_rhs_and_noise(kind, bcfg, arrays, data, t0, scan_arrays):
+    """``(G, b, noise)``: :func:`_gram_rhs` and the backprojection of the photon noise's probe
+    (:func:`nlosjax.gcv.poisson_noise_probe`), both in one batched backprojection (the pairs'
+    geometry is computed once: measured on 2 cores, the two cost 1.0–1.4× one)."""
+    from .gcv import poisson_noise_probe
+
+    G = arrays["G"]
+    probe = poisson_noise_probe(jax.lax.stop_gradient(data))
+    both = jax.vmap(lambda d: _backprojection(kind, bcfg, arrays, d, t0, scan_arrays))(
+        jnp.stack([data, probe.astype(data.dtype)]))
+    dt = G.kernel_hat.real.dtype
+    return G, both[0].astype(dt), jax.lax.stop_gradient(both[1]).astype(dt)
+
+
 def _apply_wiener(cfg, arrays, data, t0, scan_arrays):
     kind, bcfg, rule, boundary, taper = cfg
     G, b = _gram_rhs(kind, bcfg, arrays, data, t0, scan_arrays)
@@ -199,17 +213,13 @@ def _apply_gram_prior(cfg, arrays, data, t0, scan_arrays):
     from .regularized import auto_lambda, solve_prior_problem
 
     kind, bcfg, prior, solver, rule, factor, boundary, taper, warm = cfg
-    G, b = _gram_rhs(kind, bcfg, arrays, data, t0, scan_arrays)
     aux = {}
     if rule == "auto":  # snr="auto": the photon noise's λ beside GCV's, on each capture
-        from .gcv import poisson_noise_probe
-
-        probe = poisson_noise_probe(jax.lax.stop_gradient(data))
-        noise = _backprojection(kind, bcfg, arrays, probe, t0, scan_arrays)
+        G, b, noise = _gram_rhs_and_noise(kind, bcfg, arrays, data, t0, scan_arrays)
         lam, aux["lambda_gcv"], aux["lambda_noise"], aux["counts"] = auto_lambda(
-            G, b, noise.astype(b.dtype), data, boundary=boundary, taper=taper,
-            gcv_scale=factor)
+            G, b, noise, data, boundary=boundary, taper=taper, gcv_scale=factor)
     else:
+        G, b = _gram_rhs(kind, bcfg, arrays, data, t0, scan_arrays)
         lam = _lambda(rule, G, b, arrays) * factor
     x, sol = solve_prior_problem(G, b, lam, prior, solver, boundary=boundary, taper=taper,
                                  warm_start=warm)
@@ -593,7 +603,6 @@ def _plan_auto_lambda(G, kind, bcfg, meas, opts, arrays, info, lambda_rule, fact
     the photon noise's λ on each capture, inside the apply) or, with ``lambda_rule="plan"``,
     ``"fixed"`` (both once on the planning capture; the λ stored in ``arrays``, factor 1)."""
     from .deconv import lambda_info
-    from .gcv import poisson_noise_probe
     from .regularized import AUTO_RULE, auto_lambda, auto_lambda_info
 
     if lambda_rule not in (None, "apply", "plan"):
@@ -604,9 +613,8 @@ def _plan_auto_lambda(G, kind, bcfg, meas, opts, arrays, info, lambda_rule, fact
         return "auto", factor
 
     def fixed(arrays, data, t0, scan_arrays):
-        G, b = _gram_rhs(kind, bcfg, arrays, data, t0, scan_arrays)
-        noise = _backprojection(kind, bcfg, arrays, poisson_noise_probe(data), t0, scan_arrays)
-        return auto_lambda(G, b, noise.astype(b.dtype), data, boundary=opts["boundary"],
+        G, b, noise = _gram_rhs_and_noise(kind, bcfg, arrays, data, t0, scan_arrays)
+        return auto_lambda(G, b, noise, data, boundary=opts["boundary"],
                            taper=float(opts["taper"]), gcv_scale=factor)
 
     lam, *parts = jax.jit(fixed)(arrays, meas.data, meas.time.t0, _scan_arrays(meas.scan))

@@ -252,3 +252,27 @@ def test_admm_auto_takes_momentum_without_tv_and_over_relaxation_with_it():
     assert admm_acceleration(dataclasses.replace(o, accelerate=False)) == (False, 1.8)
     assert admm_acceleration(dataclasses.replace(o, tv=0.1, accelerate=True)) == (True, 1.0)
     assert admm_acceleration(dataclasses.replace(o, accelerate=False, relax=1.2)) == (False, 1.2)
+
+
+@pytest.mark.float64
+def test_auto_weight_gradient_is_the_derivative_at_the_chosen_lambda():
+    # λ is piecewise constant in the data (a ladder, and the counts test): the apply's
+    # gradient is the solution's derivative at the λ it chose, its noise probe not
+    # differentiated
+    m, grid, _ = _s_capture(1e3)
+    m = m.with_data(np.asarray(m.data, np.float64))
+    opts = dict(nonneg=False)  # the solution exact from the first step: the Wiener solution
+    p = nj.plan(m, grid, "gram-admm", **opts)
+    _, aux = p.apply_with_info(m.data, m.time.t0, m.scan)
+    assert float(aux["lambda"]) > float(aux["lambda_gcv"])  # the photon noise set it
+    fixed = nj.plan(m, grid, "gram-admm", snr=1.0 / float(aux["lambda"]), **opts)
+    W = jnp.asarray(np.random.default_rng(0).random(grid.shape))
+    g = jax.grad(lambda d: jnp.sum(W * p.apply(d, m.time.t0, m.scan)))(jnp.asarray(m.data))
+    v = jnp.asarray(np.random.default_rng(1).normal(size=m.data.shape))
+    eps = 1e-6 * float(jnp.abs(m.data).max())
+
+    def f(d):
+        return float(jnp.sum(W * fixed.apply(d, m.time.t0, m.scan)))
+
+    fd = (f(m.data + eps * v) - f(m.data - eps * v)) / (2 * eps)
+    np.testing.assert_allclose(float(jnp.vdot(g, v)), fd, rtol=1e-6)

@@ -137,14 +137,14 @@ def simulations(quick):
                 top = max(v[0] for v in sweep)
                 plateau = [f for iou, _, f in sweep if iou >= top - 0.005]
                 rules = {"gcv": 1.0, "auto": auto / gcv}
-                for name, f in rules.items():
+                for rule, f in rules.items():
                     near = any(p / 3 <= f <= p * 3 for p in plateau)
-                    lam_ratios.setdefault(name, []).append((best / f, near))
+                    lam_ratios.setdefault(rule, []).append((best / f, near))
                 print(f"  supervised optimum λ = {best}× GCV's (plateau within 0.005 IoU: "
                       f"{plateau}); snr='auto' {auto / gcv:.3g}×")
-    for name, v in lam_ratios.items():
+    for rule, v in lam_ratios.items():
         r = np.array([x for x, _ in v])
-        print(f"\n{name}: λ within 3× of the supervised optimum in "
+        print(f"\n{rule}: λ within 3× of the supervised optimum in "
               f"{int(np.sum((r >= 1 / 3) & (r <= 3)))} of {len(r)} cases, of its plateau in "
               f"{sum(n for _, n in v)} (optimum / rule: {sorted(np.round(r, 3).tolist())})")
 

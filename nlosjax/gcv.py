@@ -1,7 +1,12 @@
-"""Unsupervised choice of the Wiener ``λ`` by generalised cross-validation (GCV), exact and
-in milliseconds for the circulant model (the Fourier spectra of the kernel and the
-backprojection). Core: gram-wiener's rule (:mod:`nlosjax.deconv`, the plan) uses it;
-:mod:`nlosjax.tuning` re-exports it beside the tuning that needs the plan.
+"""Unsupervised choice of the Wiener ``λ``, exact and in milliseconds for the circulant model
+(the Fourier spectra of the kernel and the backprojection).
+
+* Generalised cross-validation (GCV, :func:`gcv_wiener`): gram-wiener's rule
+  (:mod:`nlosjax.deconv`, the plan); :mod:`nlosjax.tuning` re-exports it.
+* The photon noise's risk (:func:`noise_risk`, :func:`choose_prior_lambda`): the priors'
+  ``snr="auto"`` takes the larger of GCV's λ and the one that minimises the Wiener
+  solution's estimated error under the capture's Poisson noise, whose spectrum one more
+  backprojection (of :func:`poisson_noise_probe`) measures.
 """
 
 from __future__ import annotations

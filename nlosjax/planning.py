@@ -763,6 +763,10 @@ def _plan_gram_prior(method, kind, bcfg, meas, grid, opts, arrays, info, lambda_
                       f"{solver.rtol}, at most {solver.max_steps} steps; gradients through "
                       f"the solution (implicit: the root of the proximal-gradient map's "
                       f"preconditioned residual)")
+    if method == "gram-fista":  # what the converged flag will say, and why
+        info["solver"] += ("; FISTA's rate on this problem is set by its condition number "
+                           "(1 + λ)/λ, 10⁴–10⁸ here: of order its square root in steps, where "
+                           "gram-admm (the u-update exact in the Fourier domain) takes tens")
     info["differentiable"] = True
     return (kind, bcfg, prior, solver, rule, factor, opts["boundary"], float(opts["taper"]),
             opts["warm_start"])

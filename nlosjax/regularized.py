@@ -197,13 +197,12 @@ _solve_prior_problem = jax.jit(solve_prior_problem,
                                static_argnames=("boundary", "taper", "warm_start"))
 
 
-#: The priors' Tikhonov weight is this many times GCV's λ by default: 1, gram-wiener's own λ
-#: (the priors then refine gram-wiener's solution). Measured (``benchmarks/bench_priors.py``,
-#: 2 cores): the supervised optimum of a λ sweep of gram-admm sat at 10–30× GCV's λ on 10 of
-#: 12 noisy simulations (S and bunny, confocal 32² and 5-D 8²×8², 10⁴–10⁶ photons) and at
-#: 0.3–1× on the other two, but at ≤ 0.1× on a 16² confocal S (3 photon budgets) and below 1×
-#: on the demo scene: no fixed factor is within 3× of the optimum on all of them, so the
-#: default stays GCV's and the factor is an option.
+#: The factor on GCV's λ in the priors' rules (``snr="auto"`` and ``"gcv"``): 1, gram-wiener's
+#: own λ. Measured (``benchmarks/bench_priors.py``, 2 cores): the supervised optimum of a λ
+#: sweep of gram-admm sat at 1–300× GCV's λ on 8 noisy simulations (S and bunny, confocal 24²
+#: and 5-D 6²×6², 10⁴ and 10⁶ photons), at ≤ 1× on a 16² confocal S at 10⁶ photons and below 1×
+#: on the demo scene: no fixed factor is within 3× of the optimum on all of them. ``"auto"``
+#: raises λ where the photon noise asks for it (3–6× at 10⁴ photons, :func:`auto_lambda`).
 GCV_SCALE = 1.0
 
 

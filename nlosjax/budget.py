@@ -246,9 +246,16 @@ class _Model:
                  _Array(f"kernel {ks}", p.volume(ks), "volume"),
                  _Array(f"backprojection and {n_vol} iterate/work volumes",
                         (1 + n_vol) * p.volume(), "volume")]
-        stages = [("backprojection", self._rhs(p, opt)), ("kernel", self._kernel(p, opt)),
+        rhs = self._rhs(p, opt)
+        prior = self.method in ("gram-fista", "gram-admm")
+        if prior and opt.get("snr", "auto") == "auto":
+            # the photon noise's rule: the backprojection batched with its noise probe's
+            rhs = [dataclasses.replace(a, what=a.what + " (x2: with the noise probe's)",
+                                       nbytes=2 * a.nbytes) for a in rhs]
+            rhs.append(_Array("the photon noise probe (transient)", p.padded_data(), "data"))
+        stages = [("backprojection", rhs), ("kernel", self._kernel(p, opt)),
                   ("deconvolution", solve)]
-        if opt.get("snr", "gcv") == "gcv" and (
+        if opt.get("snr", "auto" if prior else "gcv") in ("gcv", "auto") and (
                 self.method == "gram-wiener" or opt.get("warm_start") == "wiener"):
             stages.append(("lambda (GCV)", [
                 _Array(f"padded FFT grid {fs} x 4 (GCV scores)", 4 * F, "fft"),

@@ -117,6 +117,18 @@ def test_method_options_reach_the_model_even_where_they_share_a_name():
     assert fewer.peak_bytes < f32.peak_bytes
 
 
+def test_the_priors_photon_noise_rule_counts_its_batched_backprojection():
+    exh = nj.Scan.exhaustive(nj.Scan.grid((0.0, 0.0), 0.6, (8, 8)),
+                             nj.Scan.grid((0.0, 0.0), 0.6, (8, 8)), grid_shape=(8, 8, 8, 8))
+    stages = {}
+    for snr in ("auto", "gcv"):
+        b = B.memory_budget(exh, TIME, GRID, "gram-admm", {"snr": snr}, dtype=np.float32)
+        stages[snr] = dict(b.stages)["backprojection"]
+    assert stages["auto"] > 1.9 * stages["gcv"]  # snr="auto" (the default): two at once
+    default = B.memory_budget(exh, TIME, GRID, "gram-admm", dtype=np.float32)
+    assert dict(default.stages)["backprojection"] == stages["auto"]
+
+
 def test_the_error_is_shared_with_distributed_and_pickles():
     from nlosjax.distributed import MemoryPlanError, device_memory_limit
 

@@ -53,30 +53,39 @@ def gcv_wiener(G: GramOperator, b, lams, *, bins: int | None = 4096):
     return _gcv_scores(G, b, jnp.asarray(lams), bins)
 
 
-@eqx.filter_jit
-def _gcv_scores(G, b, lams, bins):
+def _classes(G: GramOperator):
+    """``(t, w)``: ``t = |f̂|²/max|f̂|²`` per ``rfftn`` coefficient of the padded grid and the
+    coefficient's Parseval multiplicity ``w`` (``rfftn`` keeps half the last axis: interior
+    frequencies count twice)."""
     k2 = jnp.abs(G.spectrum()) ** 2
-    t = k2 / jnp.max(k2)
-    bh2 = jnp.abs(jnp.fft.rfftn(G._embed(b))) ** 2
-    # rfftn keeps half the last axis: interior frequencies count twice
     f_last = G.fft_shape[2]
     w = jnp.broadcast_to(jnp.ones(k2.shape[-1], k2.dtype).at[1:(f_last + 1) // 2].set(2.0),
                          k2.shape)
-    n = float(np.prod(G.fft_shape))
-    p = w * bh2
+    return k2 / jnp.max(k2), w
+
+
+def _pool(t, bins, *powers):
+    """For each power: its sum over each of ``bins`` log-spaced classes of ``t`` (16 decades)
+    and its own weighted mean ``t`` per class (first-order exact in the spread of ``t`` within
+    a class); ``bins=None``: every coefficient its own class."""
     if bins is None:
-        t_p, t_w, P, W = t, t, p, w
-    else:
-        lt = jnp.log10(jnp.maximum(t, 1e-16))
-        idx = jnp.clip(jnp.floor((lt + 16.0) / 16.0 * bins), 0, bins - 1).astype(jnp.int32)
-        idx = idx.ravel()
+        return [(v.ravel(), t.ravel()) for v in powers]
+    lt = jnp.log10(jnp.maximum(t, 1e-16))
+    idx = jnp.clip(jnp.floor((lt + 16.0) / 16.0 * bins), 0, bins - 1).astype(jnp.int32).ravel()
+    out = []
+    for v in powers:
+        total = jax.ops.segment_sum(v.ravel(), idx, num_segments=bins)
+        mean_t = jax.ops.segment_sum((v * t).ravel(), idx, num_segments=bins)
+        out.append((total, mean_t / jnp.maximum(total, jnp.finfo(total.dtype).tiny)))
+    return out
 
-        def pool(v):
-            return jax.ops.segment_sum(v.ravel(), idx, num_segments=bins)
 
-        W, P = pool(w), pool(p)
-        t_w = pool(w * t) / jnp.maximum(W, jnp.finfo(W.dtype).tiny)
-        t_p = pool(p * t) / jnp.maximum(P, jnp.finfo(P.dtype).tiny)
+@eqx.filter_jit
+def _gcv_scores(G, b, lams, bins):
+    t, w = _classes(G)
+    bh2 = jnp.abs(jnp.fft.rfftn(G._embed(b))) ** 2
+    n = float(np.prod(G.fft_shape))
+    (P, t_p), (W, t_w) = _pool(t, bins, w * bh2, w)
 
     def one(lam):
         num = jnp.sum(P * (lam / (t_p + lam)) ** 2) / n
@@ -155,29 +164,10 @@ def noise_risk(G: GramOperator, b, noise, lams, *, boundary: str = "edge", taper
 
 @eqx.filter_jit
 def _noise_risk(G, b, noise, lams, boundary, taper, bins):
-    k2 = jnp.abs(G.spectrum()) ** 2
-    t = k2 / jnp.max(k2)
+    t, w = _classes(G)
     p = jnp.abs(jnp.fft.rfftn(G.extend(b.astype(t.dtype), boundary, taper))) ** 2
     q = jnp.abs(jnp.fft.rfftn(G.extend(noise.astype(t.dtype), boundary, taper))) ** 2
-    f_last = G.fft_shape[2]
-    w = jnp.broadcast_to(jnp.ones(k2.shape[-1], k2.dtype).at[1:(f_last + 1) // 2].set(2.0),
-                         k2.shape)
-    if bins is None:
-        t_p = t_q = t.ravel()
-        P, Q = (w * p).ravel(), (w * q).ravel()
-    else:
-        lt = jnp.log10(jnp.maximum(t, 1e-16))
-        idx = jnp.clip(jnp.floor((lt + 16.0) / 16.0 * bins), 0, bins - 1).astype(jnp.int32)
-        idx = idx.ravel()
-
-        def pool(v):
-            return jax.ops.segment_sum(v.ravel(), idx, num_segments=bins)
-
-        # each power keeps its own weighted mean t per class (first-order exact, as GCV's)
-        P, Q = pool(w * p), pool(w * q)
-        tiny = jnp.finfo(P.dtype).tiny
-        t_p = pool(w * p * t) / jnp.maximum(P, tiny)
-        t_q = pool(w * q * t) / jnp.maximum(Q, tiny)
+    (P, t_p), (Q, t_q) = _pool(t, bins, w * p, w * q)
 
     def one(lam):
         return jnp.sum(2 * Q / (t_q + lam)) - jnp.sum((t_p + 2 * lam) / (t_p + lam) ** 2 * P)

@@ -104,15 +104,11 @@ def choose_wiener_lambda(G: GramOperator, b, lams=None):
 
 
 # -- the photon noise's rule (gram-fista / gram-admm's snr="auto") ----------------------------
-def is_count_data(data) -> bool:
-    """Whether ``data`` look like photon counts (finite, ≥ 0, integer-valued): what the
-    Poisson noise rule (:func:`choose_prior_lambda`) assumes. On the host."""
-    a = np.asarray(data)
-    if a.size == 0 or not np.issubdtype(a.dtype, np.number):
-        return False
-    if np.issubdtype(a.dtype, np.integer):
-        return bool(np.all(a >= 0))
-    return bool(np.all(np.isfinite(a)) and np.all(a >= 0) and np.all(a == np.round(a)))
+def is_count_data(data):
+    """Whether ``data`` look like photon counts (every value finite, ≥ 0 and an integer):
+    what the Poisson noise rule assumes. A boolean array (traceable: a plan decides it inside
+    its apply, so one plan serves counts and other data alike)."""
+    return jnp.all(jnp.isfinite(data) & (data >= 0) & (data == jnp.round(data)))
 
 
 def poisson_noise_probe(data, seed: int = 0):
@@ -141,10 +137,10 @@ def noise_risk(G: GramOperator, b, noise, lams, *, boundary: str = "edge", taper
     (the second form drops the λ-free ``Σ (P − N)/t``, which is enormous where ``t`` is
     tiny: in it, those frequencies weigh ``P`` and ``N`` and stay finite); its expectation is
     ``max|f̂|²·N_fft·E‖x̂_λ − ρ‖²`` plus that constant where the circulant model is exact
-    (tested). It is the photon
-    noise's risk in the reconstruction's domain, not the data's: unlike GCV (whose λ on the
-    simulations of ``benchmarks/bench_priors.py`` does not move between 10⁴ and 10⁶ photons:
-    the Gram model's own misfit sets it) it grows as the photons fall. Frequencies pooled
+    (tested). It is the photon noise's risk in the reconstruction's domain, not the data's:
+    unlike GCV (whose λ on the simulations of ``benchmarks/bench_priors.py`` does not move
+    between 10⁴ and 10⁶ photons: the Gram model's own misfit sets it) it grows as the
+    photons fall. Frequencies pooled
     into ``bins`` classes of ``t`` as in :func:`gcv_wiener` (``None``: exact sums).
 
     Parameters

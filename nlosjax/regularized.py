@@ -274,12 +274,12 @@ def auto_lambda(G: GramOperator, b, noise, data, *, boundary, taper, gcv_scale):
     are photon counts (integers ≥ 0, decided inside the program, so a plan serves both
     kinds of capture), GCV's λ times ``gcv_scale`` elsewhere. ``noise``: the
     backprojection of :func:`nlosjax.gcv.poisson_noise_probe` of ``data``."""
-    from .gcv import choose_prior_lambda
+    from .gcv import choose_prior_lambda, is_count_data
 
     b, noise, data = (jax.lax.stop_gradient(v) for v in (b, noise, data))
     lam, lam_gcv, lam_noise = choose_prior_lambda(G, b, noise, boundary=boundary, taper=taper,
                                                   gcv_scale=gcv_scale)
-    counts = jnp.all((data >= 0) & (data == jnp.round(data)))
+    counts = is_count_data(data)
     return jax.lax.stop_gradient(jnp.where(counts, lam, lam_gcv)), lam_gcv, lam_noise, counts
 
 

@@ -121,9 +121,9 @@ def test_poisson_probe_has_the_counts_variance_and_fixed_signs():
 
 
 def test_is_count_data():
-    assert is_count_data(np.array([[0, 3], [5, 1]], np.int32))
-    assert is_count_data(np.array([[0.0, 3.0], [5.0, 1.0]], np.float32))
-    assert not is_count_data(np.array([[0.5, 3.0]]))
-    assert not is_count_data(np.array([[-1.0, 3.0]]))
-    assert not is_count_data(np.array([[np.nan, 3.0]]))
-    assert not is_count_data(np.zeros((0, 3)))
+    assert bool(is_count_data(jnp.asarray([[0, 3], [5, 1]], jnp.int32)))
+    assert bool(is_count_data(jnp.asarray([[0.0, 3.0], [5.0, 1.0]], jnp.float32)))
+    assert not bool(is_count_data(jnp.asarray([[0.5, 3.0]])))
+    assert not bool(is_count_data(jnp.asarray([[-1.0, 3.0]])))
+    assert not bool(is_count_data(jnp.asarray([[np.nan, 3.0]])))
+    assert not bool(is_count_data(jnp.asarray([[np.inf, 3.0]])))

@@ -85,11 +85,20 @@ def _setup(kind, quick):
     return scan, nj.TimeAxis(0.0, 0.0048, 300), grid
 
 
-def _timed(meas, grid, method, **opts):
+def _timed(meas, grid, method, repeat=1, **opts):
+    """The reconstruction and its time: the best of ``repeat`` warm runs (this machine's
+    speed moves by tens of % between calls; the simulations' runs take well under a second)."""
     nj.reconstruct(meas, grid, method=method, **opts)  # compile + kernel cache
-    t = time.perf_counter()
-    r = nj.reconstruct(meas, grid, method=method, **opts)
-    return r, time.perf_counter() - t
+    best = np.inf
+    for _ in range(repeat):
+        t = time.perf_counter()
+        r = nj.reconstruct(meas, grid, method=method, **opts)
+        best = min(best, time.perf_counter() - t)
+    return r, best
+
+
+#: Warm runs per timing on the simulations (the best is printed, the BP's too).
+REPEAT = 5
 
 
 def simulations(quick):
@@ -106,18 +115,21 @@ def simulations(quick):
                                             noise=SpadNoise(photons=photons, dark=0.05,
                                                             ambient=0.05, jitter_sigma=0.004))
                 nj.backproject(meas, grid).block_until_ready()
-                t0 = time.perf_counter()
-                nj.backproject(meas, grid).block_until_ready()  # the voxel-driven gather
-                bp_s = time.perf_counter() - t0
+                bp_s = np.inf
+                for _ in range(REPEAT):
+                    t0 = time.perf_counter()
+                    nj.backproject(meas, grid).block_until_ready()  # the voxel-driven gather
+                    bp_s = min(bp_s, time.perf_counter() - t0)
                 print(f"\n== {name}, {kind} {scan.n_pairs} pairs, grid {grid.shape}, "
-                      f"{photons:.0e} photons; one voxel backprojection {bp_s:.3f} s")
+                      f"{photons:.0e} photons; one voxel backprojection {bp_s:.3f} s "
+                      f"(times: best of {REPEAT})")
                 print(HEAD + f"{'rmse mm':>9}{'IoU':>6}")
                 for label, method, opts in (("gram-wiener", "gram-wiener", {}),
                                             ("gram-cg", "gram-cg", {}),
                                             ("gram-admm", "gram-admm", {}),
                                             ("admm snr=gcv", "gram-admm", {"snr": "gcv"}),
                                             ("gram-fista", "gram-fista", {})):
-                    r, dt = _timed(meas, grid, method, **opts)
+                    r, dt = _timed(meas, grid, method, repeat=REPEAT, **opts)
                     r.info["time_apply_s"] = dt
                     s = metrics.score(np.asarray(r.albedo, np.float64), grid, gt_depth, mask)
                     print(row(label, r, bp_s, s), flush=True)

@@ -156,6 +156,10 @@ class WienerPriorProblem(eqx.Module):
         n = self.vol_shape
         return u[:n[0], :n[1], :n[2]]
 
+    def with_volume(self, u, v):
+        """``u`` (padded) with its volume replaced by ``v`` (the inverse of :meth:`volume`)."""
+        return jax.lax.dynamic_update_slice(u, v.astype(u.dtype), (0, 0, 0))
+
     def objective(self, u):
         v = self.data_term(u)
         return v if self.prior is None else v + self.prior.value(self.volume(u))
@@ -164,8 +168,7 @@ class WienerPriorProblem(eqx.Module):
         """The prior's prox on the volume; the pad is free."""
         if self.prior is None:
             return v
-        n = self.vol_shape
-        return v.at[:n[0], :n[1], :n[2]].set(self.prior.prox(self.volume(v), t))
+        return self.with_volume(v, self.prior.prox(self.volume(v), t))
 
     @property
     def x_shape(self):
@@ -271,7 +274,7 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0,
     start = {n: c["h" + n] if accelerate and n in moving else c[n] for n in _SPLITS}
     # the separable split's work is on the volume (a few % of the padded grid): in the pad
     # z₁ = u and y₁ = 0, so r = z₁ − y₁ differs from z₁ on the volume only
-    r = _on_volume(start["z1"], on_vol(start["z1"]) - start["y1"])
+    r = problem.with_volume(start["z1"], on_vol(start["z1"]) - start["y1"])
     den = jnp.abs(K) ** 2 / lam + 1.0 + mu
     if tv is not None:
         r = r + circular_gradient_t(start["z2"] - start["y2"])
@@ -283,7 +286,7 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0,
     ur_vol = on_vol(ur)
     v1 = ur_vol + start["y1"]
     z1_vol = v1 if seps is None else seps.prox(v1, 1.0 / mu)
-    z1 = _on_volume(ur, z1_vol)
+    z1 = problem.with_volume(ur, z1_vol)
     y1 = start["y1"] + ur_vol - z1_vol
     if tv is not None:
         _, inner = volume_masks(f, problem.vol_shape)
@@ -323,11 +326,6 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0,
         out.update(_momentum(c, start, {"z1": z1, "y1": y1, "z2": z2, "y2": y2}, ratio,
                              mu != new_mu, moving))
     return out
-
-
-def _on_volume(a, v):
-    """``a`` with its volume (at the padded grid's origin) replaced by ``v``."""
-    return jax.lax.dynamic_update_slice(a, v.astype(a.dtype), (0, 0, 0))
 
 
 def _momentum(c, start, new, ratio, mu_changed, names):

@@ -576,14 +576,18 @@ def _plan_wiener(kind, bcfg, meas, grid, opts, arrays, info, lambda_rule):
     return (kind, bcfg, rule, boundary, opts["taper"])
 
 
+def _check_lambda_rule(lambda_rule):
+    if lambda_rule not in (None, "apply", "plan"):
+        raise ValueError(f"lambda_rule: expected 'apply' or 'plan', got {lambda_rule!r}")
+
+
 def _plan_lambda(G, kind, bcfg, meas, opts, arrays, info, lambda_rule) -> str:
     """The Wiener ``λ``'s rule for the apply: ``"gcv"`` (GCV on each capture's
     backprojection, inside the apply) or ``"fixed"`` (``1/snr``, or GCV once on the planning
     capture with ``lambda_rule="plan"``; stored in ``arrays``). Says which in ``info``."""
     from .deconv import lambda_info
 
-    if lambda_rule not in (None, "apply", "plan"):
-        raise ValueError(f"lambda_rule: expected 'apply' or 'plan', got {lambda_rule!r}")
+    _check_lambda_rule(lambda_rule)
     gcv = _is_gcv(opts["snr"])
     if gcv and lambda_rule != "plan":
         info["lambda_rule"] = "gcv on each capture's backprojection, inside the apply"
@@ -605,8 +609,7 @@ def _plan_auto_lambda(G, kind, bcfg, meas, opts, arrays, info, lambda_rule, fact
     from .deconv import lambda_info
     from .regularized import AUTO_RULE, auto_lambda, auto_lambda_info
 
-    if lambda_rule not in (None, "apply", "plan"):
-        raise ValueError(f"lambda_rule: expected 'apply' or 'plan', got {lambda_rule!r}")
+    _check_lambda_rule(lambda_rule)
     scale = "" if factor == 1.0 else f" (gcv_scale {factor:g})"
     if lambda_rule != "plan":
         info["lambda_rule"] = AUTO_RULE + scale + "; on each capture, inside the apply"

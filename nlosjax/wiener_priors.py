@@ -229,19 +229,39 @@ RESTART_ETA = 0.999
 _SPLITS = ("z1", "y1", "z2", "y2")
 
 
-def admm_init(problem: WienerPriorProblem, u0, mu, accelerate: bool = False):
+def admm_init(problem: WienerPriorProblem, u0, mu, accelerate: bool = False,
+              form: str = "auto"):
     """ADMM's state for ``J`` (splits ``z₁ = u`` for the separable priors, ``z₂ = ∇u`` for
     TV); with ``accelerate``, also the extrapolated splits the next step starts from
-    (``"h"`` + name, for the splits :func:`_moving_splits`), the momentum ``alpha`` and the
-    last combined residual ``comb``.
+    (``"h"`` + name), the momentum ``alpha`` and the last combined residual ``comb``.
 
     ``z₁`` lives on the padded grid and its scaled dual ``y₁`` on the volume only: in the pad
-    the split is free (``z₁ = u``), so its dual stays exactly zero there."""
+    the split is free (``z₁ = u``), so its dual stays exactly zero there.
+
+    ``form``: ``"grid"`` keeps ``z₁`` (and its extrapolation) as padded arrays; ``"spectral"``
+    (TV-free priors only) keeps ``z₁`` on the volume and the padded quantities a step needs
+    as ``rfftn`` spectra (:func:`_spectral_step`); ``"auto"``: spectral without TV. The two
+    forms run the same iteration (the same iterates up to rounding); :func:`admm_step` and
+    :func:`admm_value` read the form from the state.
+    """
+    has_tv = split_prior(problem.prior)[0] is not None
+    if form not in ("auto", "grid", "spectral"):
+        raise ValueError(f"form: expected 'auto', 'grid' or 'spectral', got {form!r}")
+    if form == "spectral" and has_tv:
+        raise ValueError("form: 'spectral' needs TV-free priors (TV's split lives on the grid)")
+    common = {"res": jnp.asarray(jnp.inf, u0.dtype), "mu": jnp.asarray(mu, u0.dtype),
+              "obj": jnp.asarray(jnp.nan, u0.dtype), "k": jnp.asarray(0)}
+    y1 = jnp.zeros(problem.vol_shape, u0.dtype)
+    if form == "spectral" or (form == "auto" and not has_tv):
+        z1 = problem.volume(u0)
+        w = jnp.fft.rfftn(u0)
+        c = {"W": w, "z1": z1, "y1": y1, **common}
+        if accelerate:
+            c.update(R=w, hz1=z1, hy1=y1, alpha=jnp.asarray(1.0, u0.dtype),
+                     comb=jnp.asarray(jnp.inf, u0.dtype))
+        return c
     z2 = circular_gradient(u0)
-    c = {"u": u0, "z1": u0, "y1": jnp.zeros(problem.vol_shape, u0.dtype), "z2": z2,
-         "y2": jnp.zeros_like(z2), "res": jnp.asarray(jnp.inf, u0.dtype),
-         "mu": jnp.asarray(mu, u0.dtype), "obj": jnp.asarray(jnp.nan, u0.dtype),
-         "k": jnp.asarray(0)}
+    c = {"u": u0, "z1": u0, "y1": y1, "z2": z2, "y2": jnp.zeros_like(z2), **common}
     if accelerate:
         c.update({"h" + n: c[n] for n in _moving_splits(problem)})
         c.update(alpha=jnp.asarray(1.0, u0.dtype), comb=jnp.asarray(jnp.inf, u0.dtype))
@@ -264,7 +284,11 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0,
     Alg. 8; ``relax`` must be 1): the step starts from splits extrapolated along the last
     change with Nesterov's momentum, and restarts from the previous iterate whenever the
     combined primal–dual residual stops falling (by :data:`RESTART_ETA`). The stopping rule
-    still compares consecutive iterates, not the extrapolated points."""
+    still compares consecutive iterates, not the extrapolated points.
+
+    A state of the spectral form (:func:`admm_init`) takes :func:`_spectral_step`."""
+    if "W" in c:
+        return _spectral_step(problem, c, adapt, relax, accelerate)
     tv, seps = split_prior(problem.prior)
     lam, mu = problem.lam, c["mu"]
     f = problem.fft_shape
@@ -328,24 +352,110 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0,
     return out
 
 
+def _restart(c, comb, mu_changed):
+    """Fast ADMM's momentum rule (Goldstein et al. 2014, Alg. 8) from the combined residual
+    ``comb``: ``(go, beta, state)``, ``go`` false to restart from the previous iterate,
+    ``state`` the next ``alpha`` and ``comb``."""
+    go = (comb < RESTART_ETA * c["comb"]) & ~mu_changed  # a new penalty restarts too
+    alpha = (1.0 + jnp.sqrt(1.0 + 4.0 * c["alpha"] ** 2)) / 2.0
+    beta = (c["alpha"] - 1.0) / alpha
+    return go, beta, {
+        "alpha": jnp.where(go, alpha, 1.0).astype(c["alpha"].dtype),
+        "comb": jnp.where(go, comb, c["comb"] / RESTART_ETA).astype(c["comb"].dtype)}
+
+
 def _momentum(c, start, new, ratio, mu_changed, names):
     """Fast ADMM's extrapolation or restart (Goldstein et al. 2014, Alg. 8) of the splits
     ``names``, from the step's start ``start``, its result ``new`` and the previous iterate
     in ``c``."""
     comb = sum(jnp.sum((new[n] - start[n]) ** 2) for n in names)
-    go = (comb < RESTART_ETA * c["comb"]) & ~mu_changed  # a new penalty restarts too
-    alpha = (1.0 + jnp.sqrt(1.0 + 4.0 * c["alpha"] ** 2)) / 2.0
-    beta = (c["alpha"] - 1.0) / alpha
-    out = {}
+    go, beta, out = _restart(c, comb, mu_changed)
     for n in names:
         scale = ratio if n[0] == "y" else 1.0
         ahead = new[n] + beta * (new[n] - c[n])
         out["h" + n] = jnp.where(go, ahead, c[n]) * scale
-    out["alpha"] = jnp.where(go, alpha, 1.0).astype(c["alpha"].dtype)
-    out["comb"] = jnp.where(go, comb, c["comb"] / RESTART_ETA).astype(c["comb"].dtype)
     return out
 
 
 def admm_value(problem: WienerPriorProblem, c):
-    """``u`` from the feasible split ``z₁`` (the priors' constraints hold on it)."""
+    """``u`` from the feasible split ``z₁`` (the priors' constraints hold on it), on the
+    padded grid (one inverse FFT for a state of the spectral form)."""
+    if "W" in c:  # W = F(z₁ − y₁) with y₁ on the volume: the pad is z₁'s
+        return problem.with_volume(jnp.fft.irfftn(c["W"], s=problem.fft_shape), c["z1"])
     return c["z1"]
+
+
+# -- the spectral form: ADMM without TV on the volume and the spectra -------------------------
+# Without TV the splits are z₁ = u in the pad (its dual y₁ zero there), so the padded grid
+# enters a step only through the u-update's right-hand side r = z₁ − y₁, which is linear in
+# the previous u and in volume-sized corrections. Kept as the spectrum W = F(z₁ − y₁), it
+# needs per step one FFT of a volume-sized array into the padded spectrum and one inverse
+# FFT of the spectrum back to the volume, each transforming only the lines that can be
+# non-zero (or are kept), instead of a full rfftn/irfftn pair: the same iterates for about
+# 0.65 of the step's time (96×96×48 grid, 32×32×24 volume; 2 cores).
+def _embed_rfftn(v, f):
+    """``rfftn`` of ``v`` (a volume) zero-padded to ``f`` at the origin: z, then y, then x,
+    each on the lines that hold the volume."""
+    x = jnp.fft.rfft(v, n=f[2], axis=2)
+    x = jnp.fft.fft(x, n=f[1], axis=1)
+    return jnp.fft.fft(x, n=f[0], axis=0)
+
+
+def _volume_irfftn(x, f, n):
+    """``irfftn(x, s=f)[:n₀, :n₁, :n₂]``: x, y, z, each on the lines the volume keeps."""
+    x = jnp.fft.ifft(x, axis=0)[:n[0]]
+    x = jnp.fft.ifft(x, axis=1)[:, :n[1]]
+    return jnp.fft.irfft(x, n=f[2], axis=2)[:, :, :n[2]]
+
+
+def _spectral_step(problem: WienerPriorProblem, c, adapt, relax, accelerate):
+    """:func:`admm_step` for a state of the spectral form (no TV): ``W = F(z₁ − y₁)`` and,
+    with ``accelerate``, its extrapolation ``R`` (the next step's start) are spectra; ``z₁``,
+    ``y₁`` and their extrapolations live on the volume."""
+    _, seps = split_prior(problem.prior)
+    lam, mu = problem.lam, c["mu"]
+    f, n = problem.fft_shape, problem.vol_shape
+    K = problem.kernel_hat
+    r_hat, hz, hy = (c["R"], c["hz1"], c["hy1"]) if accelerate else (c["W"], c["z1"], c["y1"])
+    uh = (jnp.conj(K) * problem.b_hat / lam + mu * r_hat) / (jnp.abs(K) ** 2 / lam + 1.0 + mu)
+    u = _volume_irfftn(uh, f, n)
+    ur = u if relax == 1.0 else relax * u + (1.0 - relax) * hz
+    v1 = ur + hy
+    z1 = v1 if seps is None else seps.prox(v1, 1.0 / mu)
+    y1 = hy + ur - z1
+    nz = jnp.maximum(jnp.linalg.norm(z1), jnp.finfo(u.dtype).tiny)
+    change = jnp.linalg.norm(z1 - c["z1"]) / nz
+    split = jnp.linalg.norm(u - z1) / nz
+    w = _rfft_weights(f, u.dtype)
+    data = 0.5 * jnp.sum(w * (jnp.abs(K * uh - problem.b_hat) ** 2 / lam + jnp.abs(uh) ** 2))
+    obj = data if problem.prior is None else data + problem.prior.value(z1)
+    new_mu = mu
+    if adapt:
+        go = (c["k"] % 10 == 9) & (c["k"] < 500)
+        new_mu = jnp.where(go & (split > 10 * change), 2 * mu,
+                           jnp.where(go & (change > 10 * split), mu / 2, mu))
+    ratio = mu / new_mu
+    # W′ = F(ur + E(z₁ − ur − y₁)) with F(ur) = α û + (1 − α) F(hz₁) and F(hz₁) = R + F(E(hy₁)):
+    # one volume-sized FFT carries every volume correction
+    corr = z1 - y1 - ur + (0.0 if relax == 1.0 else (1.0 - relax) * hy)
+    w_new = uh if relax == 1.0 else relax * uh + (1.0 - relax) * r_hat
+    w_new = w_new + _embed_rfftn(corr, f)
+    out = {"z1": z1, "y1": y1 * ratio, "res": jnp.maximum(change, split), "mu": new_mu,
+           "obj": obj.real.astype(u.dtype), "k": c["k"] + 1}
+    # W is stored with the duals as stored (scaled by the penalty's change)
+    out["W"] = w_new if not adapt else w_new - _embed_rfftn(y1 * (ratio - 1.0), f)
+    if not accelerate:
+        return out
+    # the combined residual ‖z₁ − hz₁‖² + ‖y₁ − hy₁‖² on the padded grid: z₁ − hz₁ is
+    # W − R in the pad and (W − R) + (y₁ − hy₁) on the volume (Parseval for the whole grid)
+    d = (z1 - y1) - (hz - hy)
+    dy = y1 - hy
+    whole = jnp.sum(w * jnp.abs(w_new - r_hat) ** 2)
+    comb = whole - jnp.sum(d**2) + jnp.sum((d + dy) ** 2) + jnp.sum(dy**2)
+    go, beta, rest = _restart(c, comb, mu != new_mu)
+    r_next = jnp.where(go, w_new + beta * (w_new - c["W"]), c["W"])
+    if adapt:  # a restart after a new penalty: the previous duals, rescaled
+        r_next = r_next - _embed_rfftn(jnp.where(go, 0.0, c["y1"] * (ratio - 1.0)), f)
+    out.update(R=r_next, hz1=jnp.where(go, z1 + beta * (z1 - c["z1"]), c["z1"]),
+               hy1=jnp.where(go, y1 + beta * (y1 - c["y1"]), c["y1"]) * ratio, **rest)
+    return out

@@ -124,7 +124,7 @@ def test_admm_step_carries_the_objective_and_a_volume_dual(weights):
     from nlosjax.wiener_priors import admm_init, admm_step
 
     _, _, p = _problem(make_prior(**weights))
-    c = admm_init(p, p.wiener(), 100.0, accelerate=True)
+    c = admm_init(p, p.wiener(), 100.0, accelerate=True, form="grid")
     assert c["y1"].shape == p.vol_shape  # the dual of the free pad is zero: not stored
     for _ in range(4):
         c = admm_step(p, c, adapt=False, accelerate=True)
@@ -134,6 +134,34 @@ def test_admm_step_carries_the_objective_and_a_volume_dual(weights):
     # in the pad the split is free: z₁ = u there
     pad = jnp.ones(p.fft_shape, bool).at[:8, :9, :7].set(False)
     assert float(jnp.max(jnp.abs(jnp.where(pad, c["z1"] - c["u"], 0.0)))) == 0.0
+
+
+@pytest.mark.float64
+@pytest.mark.parametrize("accelerate, relax, adapt, mu", [
+    (True, 1.0, False, 20.0), (False, 1.0, False, 20.0), (False, 1.8, False, 20.0),
+    (True, 1.0, True, 3e4), (False, 1.8, True, 0.3)])  # adapt: μ moves both ways
+def test_spectral_admm_runs_the_grid_iteration(accelerate, relax, adapt, mu):
+    """Without TV the default state keeps the padded splits as spectra (one volume-sized FFT
+    each way per step): its iterates, objective, residual, penalty and momentum are the
+    padded-grid iteration's to rounding."""
+    from nlosjax.wiener_priors import admm_init, admm_step, admm_value
+
+    _, _, p = _problem(make_prior(nonneg=True, l1=0.05))
+    cs = admm_init(p, p.wiener(), mu, accelerate)
+    cg = admm_init(p, p.wiener(), mu, accelerate, form="grid")
+    assert "W" in cs and cs["z1"].shape == p.vol_shape and "W" not in cg
+    for _ in range(40):
+        cs = admm_step(p, cs, adapt, relax, accelerate)
+        cg = admm_step(p, cg, adapt, relax, accelerate)
+    vs, vg = admm_value(p, cs), admm_value(p, cg)
+    assert vs.shape == p.fft_shape
+    assert float(jnp.max(jnp.abs(vs - vg))) < 1e-12 * float(jnp.max(jnp.abs(vg)))
+    for key in ("res", "obj", "mu") + (("alpha", "comb") if accelerate else ()):
+        assert float(cs[key]) == pytest.approx(float(cg[key]), rel=1e-9), key
+    if adapt:
+        assert float(cs["mu"]) != mu  # the penalty did move
+    with pytest.raises(ValueError, match="spectral"):
+        admm_init(_problem(make_prior(nonneg=True, tv=0.1))[2], p.wiener(), mu, form="spectral")
 
 
 def test_converged_flag_is_honest():

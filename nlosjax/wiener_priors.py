@@ -277,7 +277,8 @@ def _moving_splits(problem: WienerPriorProblem) -> tuple[str, ...]:
 def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0,
               accelerate: bool = False):
     """One ADMM step on ``J``: the u-update ``((|K′|²/λ + 1) + μ(1 + ∇ᵀ∇)) u = …`` is exact and
-    diagonal after one ``rfftn`` (one FFT pair per step); the z-updates are the priors' proxes
+    diagonal after one ``rfftn`` (one FFT pair per step, pruned to the volume in the spectral
+    form); the z-updates are the priors' proxes
     (separable: per voxel; TV: shrinkage of the differences inside the volume).
 
     ``accelerate``: fast ADMM with restart (Goldstein, O'Donoghue, Setzer & Baraniuk 2014,

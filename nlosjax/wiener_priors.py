@@ -238,24 +238,34 @@ def admm_init(problem: WienerPriorProblem, u0, mu, accelerate: bool = False,
     ``z₁`` lives on the padded grid and its scaled dual ``y₁`` on the volume only: in the pad
     the split is free (``z₁ = u``), so its dual stays exactly zero there.
 
-    ``form``: ``"grid"`` keeps ``z₁`` (and its extrapolation) as padded arrays; ``"spectral"``
-    (TV-free priors only) keeps ``z₁`` on the volume and the padded quantities a step needs
-    as ``rfftn`` spectra (:func:`_spectral_step`); ``"auto"``: spectral without TV. The two
-    forms run the same iteration (the same iterates up to rounding); :func:`admm_step` and
+    ``form``: ``"grid"`` keeps ``z₁`` (and its extrapolation) and TV's ``z₂``, ``y₂`` as
+    padded arrays; ``"spectral"`` keeps the splits on the volume (TV's on the differences
+    inside it) and the padded quantities a step needs as one ``rfftn`` spectrum
+    (:func:`_spectral_step`); not for TV with ``accelerate`` (whose momentum would need the
+    pad's differences too). ``"auto"``: spectral wherever it applies. The two forms run the
+    same iteration (the same iterates up to rounding); :func:`admm_step` and
     :func:`admm_value` read the form from the state.
     """
     has_tv = split_prior(problem.prior)[0] is not None
     if form not in ("auto", "grid", "spectral"):
         raise ValueError(f"form: expected 'auto', 'grid' or 'spectral', got {form!r}")
-    if form == "spectral" and has_tv:
-        raise ValueError("form: 'spectral' needs TV-free priors (TV's split lives on the grid)")
+    if form == "spectral" and has_tv and accelerate:
+        raise ValueError("form: 'spectral' does not combine TV with accelerate=True (the "
+                         "momentum would extrapolate TV's split in the pad); use form='grid' "
+                         "or accelerate=False")
     common = {"res": jnp.asarray(jnp.inf, u0.dtype), "mu": jnp.asarray(mu, u0.dtype),
               "obj": jnp.asarray(jnp.nan, u0.dtype), "k": jnp.asarray(0)}
     y1 = jnp.zeros(problem.vol_shape, u0.dtype)
-    if form == "spectral" or (form == "auto" and not has_tv):
+    if form == "spectral" or (form == "auto" and not (has_tv and accelerate)):
         z1 = problem.volume(u0)
         w = jnp.fft.rfftn(u0)
         c = {"W": w, "z1": z1, "y1": y1, **common}
+        if has_tv:  # z₂ = ∇u on the volume's inner differences, y₂ = 0: r = (1 + ∇ᵀ∇)u
+            inner = _inner_volume(problem.vol_shape)
+            c.update(z2=jnp.where(inner, circular_gradient(z1), 0.0),
+                     y2=jnp.zeros((3,) + tuple(problem.vol_shape), u0.dtype),
+                     P=w, d1=jnp.zeros_like(z1))
+            c["W"] = w * (1.0 + laplacian_symbol(problem.fft_shape, u0.dtype))
         if accelerate:
             c.update(R=w, hz1=z1, hy1=y1, alpha=jnp.asarray(1.0, u0.dtype),
                      comb=jnp.asarray(jnp.inf, u0.dtype))
@@ -381,8 +391,11 @@ def _momentum(c, start, new, ratio, mu_changed, names):
 def admm_value(problem: WienerPriorProblem, c):
     """``u`` from the feasible split ``z₁`` (the priors' constraints hold on it), on the
     padded grid (one inverse FFT for a state of the spectral form)."""
+    f = problem.fft_shape
+    if "P" in c:  # with TV: P = F(ur), and z₁ = ur in the pad
+        return problem.with_volume(jnp.fft.irfftn(c["P"], s=f), c["z1"])
     if "W" in c:  # W = F(z₁ − y₁) with y₁ on the volume: the pad is z₁'s
-        return problem.with_volume(jnp.fft.irfftn(c["W"], s=problem.fft_shape), c["z1"])
+        return problem.with_volume(jnp.fft.irfftn(c["W"], s=f), c["z1"])
     return c["z1"]
 
 
@@ -409,16 +422,44 @@ def _volume_irfftn(x, f, n):
     return jnp.fft.irfft(x, n=f[2], axis=2)[:, :, :n[2]]
 
 
+def _inner_volume(n):
+    """:func:`volume_masks`' ``inner`` on the volume: the differences between neighbours
+    inside it (``(3,) + n``)."""
+    return jnp.stack([(jnp.arange(n[a]) < n[a] - 1).reshape([-1 if i == a else 1
+                                                             for i in range(3)])
+                      & jnp.ones(n, bool) for a in range(3)])
+
+
+def _tv_split(tv, v2, inner, mu):
+    """TV's z₂-update on the differences inside the volume (``inner``): shrinkage by
+    ``tv.weight/μ``, isotropic over the three axes or per axis."""
+    k = jnp.asarray(tv.weight, v2.dtype) / mu
+    if tv.isotropic:
+        nrm = jnp.sqrt(jnp.sum(jnp.where(inner, v2, 0.0) ** 2, axis=0, keepdims=True))
+        return v2 * jnp.maximum(1.0 - k / jnp.maximum(nrm, jnp.finfo(v2.dtype).tiny), 0.0)
+    return jnp.sign(v2) * jnp.maximum(jnp.abs(v2) - k, 0.0)
+
+
 def _spectral_step(problem: WienerPriorProblem, c, adapt, relax, accelerate):
-    """:func:`admm_step` for a state of the spectral form (no TV): ``W = F(z₁ − y₁)`` and,
-    with ``accelerate``, its extrapolation ``R`` (the next step's start) are spectra; ``z₁``,
-    ``y₁`` and their extrapolations live on the volume."""
-    _, seps = split_prior(problem.prior)
+    """:func:`admm_step` for a state of the spectral form: the u-update's right-hand side
+    ``r = z₁ − y₁ + ∇ᵀ(z₂ − y₂)`` as the spectrum ``W`` (with ``accelerate``, its
+    extrapolation ``R``, the next step's start); ``z₁``, ``y₁``, TV's ``z₂``, ``y₂`` (on the
+    differences inside the volume) and their extrapolations live on the volume.
+
+    In the pad (and on the differences that reach into it) the splits are free: ``z₁ = ur``,
+    ``z₂ = ∇ur`` there with zero duals (``ur = α u + (1 − α) z₁,start``, over-relaxation α),
+    so the next right-hand side is ``α(1 + ∇ᵀ∇)û + (1 − α)R`` plus the volume's corrections,
+    all in one volume-sized FFT."""
+    tv, seps = split_prior(problem.prior)
     lam, mu = problem.lam, c["mu"]
     f, n = problem.fft_shape, problem.vol_shape
     K = problem.kernel_hat
     r_hat, hz, hy = (c["R"], c["hz1"], c["hy1"]) if accelerate else (c["W"], c["z1"], c["y1"])
-    uh = (jnp.conj(K) * problem.b_hat / lam + mu * r_hat) / (jnp.abs(K) ** 2 / lam + 1.0 + mu)
+    den = jnp.abs(K) ** 2 / lam + 1.0 + mu
+    if tv is not None:
+        lap = laplacian_symbol(f, K.real.dtype)
+        den = den + mu * lap
+    uh = (jnp.conj(K) * problem.b_hat / lam + mu * r_hat) / den
     u = _volume_irfftn(uh, f, n)
     ur = u if relax == 1.0 else relax * u + (1.0 - relax) * hz
     v1 = ur + hy
@@ -426,7 +467,26 @@ def _spectral_step(problem: WienerPriorProblem, c, adapt, relax, accelerate):
     y1 = hy + ur - z1
     nz = jnp.maximum(jnp.linalg.norm(z1), jnp.finfo(u.dtype).tiny)
     change = jnp.linalg.norm(z1 - c["z1"]) / nz
-    split = jnp.linalg.norm(u - z1) / nz
+    split = jnp.sum((u - z1) ** 2)
+    # W′ = F(ur + E(z₁ − ur − y₁)) with F(ur) = α û + (1 − α) F(z₁,start) and
+    # F(z₁,start) = R − F(∇ᵀ(z₂ − y₂)start) + F(E(y₁,start)); with TV the same for ∇ᵀ(z₂ − y₂)
+    corr = z1 - y1 - ur + (0.0 if relax == 1.0 else (1.0 - relax) * hy)
+    w_new = uh if tv is None else (1.0 + lap) * uh
+    if tv is not None:
+        inner = _inner_volume(n)
+        gu = jnp.where(inner, circular_gradient(u), 0.0)  # the volume's inner differences
+        z2s, y2s = c["z2"], c["y2"]
+        gr = gu if relax == 1.0 else relax * gu + (1.0 - relax) * z2s
+        v2 = gr + y2s
+        z2 = jnp.where(inner, _tv_split(tv, v2, inner, mu), 0.0)
+        y2 = jnp.where(inner, y2s + gr - z2, 0.0)
+        split = split + jnp.sum((gu - z2) ** 2)
+        t = z2 - y2 - gr + (0.0 if relax == 1.0 else (1.0 - relax) * y2s)
+        corr = corr + circular_gradient_t(t)  # t is zero off the inner differences
+    if relax != 1.0:
+        w_new = relax * w_new + (1.0 - relax) * r_hat
+    w_new = w_new + _embed_rfftn(corr, f)
+    split = jnp.sqrt(split) / nz
     w = _rfft_weights(f, u.dtype)
     data = 0.5 * jnp.sum(w * (jnp.abs(K * uh - problem.b_hat) ** 2 / lam + jnp.abs(uh) ** 2))
     obj = data if problem.prior is None else data + problem.prior.value(z1)
@@ -436,15 +496,18 @@ def _spectral_step(problem: WienerPriorProblem, c, adapt, relax, accelerate):
         new_mu = jnp.where(go & (split > 10 * change), 2 * mu,
                            jnp.where(go & (change > 10 * split), mu / 2, mu))
     ratio = mu / new_mu
-    # W′ = F(ur + E(z₁ − ur − y₁)) with F(ur) = α û + (1 − α) F(hz₁) and F(hz₁) = R + F(E(hy₁)):
-    # one volume-sized FFT carries every volume correction
-    corr = z1 - y1 - ur + (0.0 if relax == 1.0 else (1.0 - relax) * hy)
-    w_new = uh if relax == 1.0 else relax * uh + (1.0 - relax) * r_hat
-    w_new = w_new + _embed_rfftn(corr, f)
     out = {"z1": z1, "y1": y1 * ratio, "res": jnp.maximum(change, split), "mu": new_mu,
            "obj": obj.real.astype(u.dtype), "k": c["k"] + 1}
+    dual = y1 if tv is None else y1 + circular_gradient_t(y2)
     # W is stored with the duals as stored (scaled by the penalty's change)
-    out["W"] = w_new if not adapt else w_new - _embed_rfftn(y1 * (ratio - 1.0), f)
+    out["W"] = w_new if not adapt else w_new - _embed_rfftn(dual * (ratio - 1.0), f)
+    if tv is not None:
+        # z₁'s pad (the value's) is ur's; W mixes it with TV's split through ∇ᵀ, so with TV
+        # the state carries F(ur) itself: û, or with over-relaxation α û + (1 − α) F(z₁,start)
+        # where F(z₁,start) = F(ur,start) + F(E(z₁ − ur)start) (one more volume-sized FFT)
+        p_new = uh if relax == 1.0 else (
+            relax * uh + (1.0 - relax) * (c["P"] + _embed_rfftn(c["d1"], f)))
+        out.update(z2=z2, y2=y2 * ratio, P=p_new, d1=z1 - ur)
     if not accelerate:
         return out
     # the combined residual ‖z₁ − hz₁‖² + ‖y₁ − hy₁‖² on the padded grid: z₁ − hz₁ is

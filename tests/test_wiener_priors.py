@@ -136,17 +136,21 @@ def test_admm_step_carries_the_objective_and_a_volume_dual(weights):
     assert float(jnp.max(jnp.abs(jnp.where(pad, c["z1"] - c["u"], 0.0)))) == 0.0
 
 
+_SOLVER_CASES = [(True, 1.0, False, 20.0), (False, 1.0, False, 20.0), (False, 1.8, False, 20.0),
+                 (True, 1.0, True, 3e4), (False, 1.8, True, 0.3)]  # adapt: μ moves both ways
+
+
 @pytest.mark.float64
-@pytest.mark.parametrize("accelerate, relax, adapt, mu", [
-    (True, 1.0, False, 20.0), (False, 1.0, False, 20.0), (False, 1.8, False, 20.0),
-    (True, 1.0, True, 3e4), (False, 1.8, True, 0.3)])  # adapt: μ moves both ways
-def test_spectral_admm_runs_the_grid_iteration(accelerate, relax, adapt, mu):
-    """Without TV the default state keeps the padded splits as spectra (one volume-sized FFT
-    each way per step): its iterates, objective, residual, penalty and momentum are the
-    padded-grid iteration's to rounding."""
+@pytest.mark.parametrize("tv, accelerate, relax, adapt, mu",  # TV with momentum: the grid
+                         [(tv, *case) for tv in (0.0, 0.1) for case in _SOLVER_CASES
+                          if not (tv and case[0])])
+def test_spectral_admm_runs_the_grid_iteration(tv, accelerate, relax, adapt, mu):
+    """The default state keeps the padded splits as spectra (one volume-sized FFT each way per
+    step; TV's split on the volume's inner differences): its iterates, padded value,
+    objective, residual, penalty and momentum are the padded-grid iteration's to rounding."""
     from nlosjax.wiener_priors import admm_init, admm_step, admm_value
 
-    _, _, p = _problem(make_prior(nonneg=True, l1=0.05))
+    _, _, p = _problem(make_prior(nonneg=True, l1=0.05, tv=tv))
     cs = admm_init(p, p.wiener(), mu, accelerate)
     cg = admm_init(p, p.wiener(), mu, accelerate, form="grid")
     assert "W" in cs and cs["z1"].shape == p.vol_shape and "W" not in cg
@@ -160,8 +164,17 @@ def test_spectral_admm_runs_the_grid_iteration(accelerate, relax, adapt, mu):
         assert float(cs[key]) == pytest.approx(float(cg[key]), rel=1e-9), key
     if adapt:
         assert float(cs["mu"]) != mu  # the penalty did move
-    with pytest.raises(ValueError, match="spectral"):
-        admm_init(_problem(make_prior(nonneg=True, tv=0.1))[2], p.wiener(), mu, form="spectral")
+
+
+def test_spectral_admm_form_is_checked():
+    from nlosjax.wiener_priors import admm_init
+
+    _, _, p = _problem(make_prior(nonneg=True, tv=0.1), dtype=jnp.float32)
+    assert "W" not in admm_init(p, p.wiener(), 100.0, accelerate=True)  # auto: the grid
+    with pytest.raises(ValueError, match="spectral.*accelerate"):
+        admm_init(p, p.wiener(), 100.0, accelerate=True, form="spectral")
+    with pytest.raises(ValueError, match="form"):
+        admm_init(p, p.wiener(), 100.0, form="fourier")
 
 
 def test_converged_flag_is_honest():

@@ -416,8 +416,9 @@ def _gram_fista(meas, grid, opts: FISTAOptions, *, timer, operators=SINGLE_DEVIC
 @register_method("gram-admm", ADMMOptions)
 def _gram_admm(meas, grid, opts: ADMMOptions, *, timer, operators=SINGLE_DEVICE):
     """Regularised Gram deconvolution by ADMM: the u-update exact in the Fourier domain (one
-    FFT pair per step; without TV, one volume-sized FFT each way, the padded splits kept as
-    spectra), the separable priors' and TV's updates exact in their splits.
+    FFT pair per step, pruned to one volume-sized FFT each way: the pad's splits are kept as
+    a spectrum, the priors' on the volume; TV with momentum keeps the padded grid), the
+    separable priors' and TV's updates exact in their splits.
 
     ``mu``: the penalty relative to the unit Tikhonov term; ``accelerate``: fast ADMM with
     restart (Goldstein et al. 2014; :func:`nlosjax.wiener_priors.admm_step`); ``relax``:
@@ -430,9 +431,10 @@ def _gram_admm(meas, grid, opts: ADMMOptions, *, timer, operators=SINGLE_DEVICE)
     steps and stopped 1.0, 3.2 and 2.2 % from it; plain ADMM over-relaxed by 1.8 (the previous
     default) took 63, 98 and 60 steps to 3.1, 4.0 and 3.7 %. On data_s_u's derived 128³ grid
     (FFT 384×384×256) the accelerated run converged in 133 steps (130 s), the over-relaxed one
-    did not in 300 (252 s); these times predate the spectral form of the TV-free step
+    did not in 300 (252 s); these times predate the spectral form of the step
     (:func:`nlosjax.wiener_priors.admm_init`), which runs the same steps in 0.70–0.78 of the
-    time (data_s_u at 128³, the toy at 105³, the demo). ``mu=50`` with ``rtol=2e-3`` did
+    time without TV (data_s_u at 128³, the toy at 105³, the demo) and 0.26–0.35 with
+    ``tv=0.1`` (data_s_u at 64³, the toy at 52³, the demo, simulations). ``mu=50`` with ``rtol=2e-3`` did
     better on the three small cases (43, 62, 40 steps, 0.9–2.3 %) but took 247 steps on the
     128³ grid. Over-relaxation on top of
     the momentum helped less (relax 1.5: 37 and 81 steps to rtol 1e-3 on the small data_s_u and

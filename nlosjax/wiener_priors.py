@@ -399,14 +399,16 @@ def admm_value(problem: WienerPriorProblem, c):
     return c["z1"]
 
 
-# -- the spectral form: ADMM without TV on the volume and the spectra -------------------------
-# Without TV the splits are z₁ = u in the pad (its dual y₁ zero there), so the padded grid
-# enters a step only through the u-update's right-hand side r = z₁ − y₁, which is linear in
-# the previous u and in volume-sized corrections. Kept as the spectrum W = F(z₁ − y₁), it
-# needs per step one FFT of a volume-sized array into the padded spectrum and one inverse
-# FFT of the spectrum back to the volume, each transforming only the lines that can be
-# non-zero (or are kept), instead of a full rfftn/irfftn pair: the same iterates for about
-# 0.65 of the step's time (96×96×48 grid, 32×32×24 volume; 2 cores).
+# -- the spectral form: ADMM's splits on the volume, the pad's part as a spectrum ---------------
+# In the pad the splits are free: z₁ = ur there (ur = u, over-relaxed: α u + (1 − α) z₁,start)
+# and TV's z₂ = ∇ur on the differences that reach into the pad, with zero duals. So the padded
+# grid enters a step only through the u-update's right-hand side r = z₁ − y₁ + ∇ᵀ(z₂ − y₂),
+# which is linear in the previous spectra and in volume-sized corrections. Kept as the
+# spectrum W = F(r), a step needs one FFT of a volume-sized array into the padded spectrum and
+# one inverse FFT of the spectrum back to the volume, each transforming only the lines that
+# can be non-zero (or are kept), instead of a full rfftn/irfftn pair, and TV's shrinkage and
+# differences run on the volume instead of three padded grids. The same iterates, in 0.68–0.90
+# of the time without TV and 0.26–0.35 with it (simulations, data_s_u, the toy; 2 cores).
 def _embed_rfftn(v, f):
     """``rfftn`` of ``v`` (a volume) zero-padded to ``f`` at the origin: z, then y, then x,
     each on the lines that hold the volume."""

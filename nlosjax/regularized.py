@@ -433,14 +433,14 @@ def _gram_admm(meas, grid, opts: ADMMOptions, *, timer, operators=SINGLE_DEVICE)
     (FFT 384×384×256) the accelerated run converged in 133 steps (130 s), the over-relaxed one
     did not in 300 (252 s); these times predate the spectral form of the step
     (:func:`nlosjax.wiener_priors.admm_init`), which runs the same steps in 0.70–0.78 of the
-    time without TV (data_s_u at 128³, the toy at 105³, the demo) and 0.26–0.35 with
-    ``tv=0.1`` (data_s_u at 64³, the toy at 52³, the demo, simulations). ``mu=50`` with ``rtol=2e-3`` did
-    better on the three small cases (43, 62, 40 steps, 0.9–2.3 %) but took 247 steps on the
-    128³ grid. Over-relaxation on top of
-    the momentum helped less (relax 1.5: 37 and 81 steps to rtol 1e-3 on the small data_s_u and
-    the toy at ``mu=50``, against 47 and 66 with relax 1). With ``tv=0.1`` the momentum did not
-    help: on the small data_s_u 85 steps either way, stopping 9.6 % from the converged volume
-    against 7.7 % over-relaxed; on the demo 74 steps to 8.3 % against 70 to 7.2 %.
+    time without TV (data_s_u at 128³, the toy at 105³, the demo) and 0.26–0.35 with ``tv=0.1``
+    (data_s_u at 64³, the toy at 52³, the demo, simulations). ``mu=50`` with ``rtol=2e-3`` did
+    better on the three small cases (43, 62, 40 steps, 0.9–2.3 %) but took 247 steps on the 128³
+    grid. Over-relaxation on top of the momentum helped less (relax 1.5: 37 and 81 steps to rtol
+    1e-3 on the small data_s_u and the toy at ``mu=50``, against 47 and 66 with relax 1). With
+    ``tv=0.1`` the momentum did not help: on the small data_s_u 85 steps either way, stopping
+    9.6 % from the converged volume against 7.7 % over-relaxed; on the demo 74 steps to 8.3 %
+    against 70 to 7.2 %.
     """
     return _gram_regularised("gram-admm", meas, grid, opts, timer, operators)
 

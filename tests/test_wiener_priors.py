@@ -154,9 +154,10 @@ def test_spectral_admm_runs_the_grid_iteration(tv, accelerate, relax, adapt, mu)
     cs = admm_init(p, p.wiener(), mu, accelerate)
     cg = admm_init(p, p.wiener(), mu, accelerate, form="grid")
     assert "W" in cs and cs["z1"].shape == p.vol_shape and "W" not in cg
+    step = jax.jit(admm_step, static_argnums=(2, 3, 4))
     for _ in range(40):
-        cs = admm_step(p, cs, adapt, relax, accelerate)
-        cg = admm_step(p, cg, adapt, relax, accelerate)
+        cs = step(p, cs, adapt, relax, accelerate)
+        cg = step(p, cg, adapt, relax, accelerate)
     vs, vg = admm_value(p, cs), admm_value(p, cg)
     assert vs.shape == p.fft_shape
     assert float(jnp.max(jnp.abs(vs - vg))) < 1e-12 * float(jnp.max(jnp.abs(vg)))

@@ -10,14 +10,14 @@ from the shapes alone: no compilation, nothing allocated, milliseconds even for 
 with a :class:`MemoryPlanError` that names the need, the limit and the remedies that fit
 (a smaller grid, pair chunking, fewer time bins, sharding over devices).
 
-The estimate is meant to be conservative: every stage counts the arrays XLA keeps alive at
-its peak, rounded up (measured on CPU with XLA's compiled memory analysis: the voxel-driven
-backprojection holds about 3 copies of the transient and a few volumes, the forward model
-~4.5 volume temporaries per pair of its chunk, the Wiener solve ~3.5 padded real grids, ADMM
-~14, LCT ~3.4 and f-k ~5.8 padded grids; the model takes 3, 4 and 5, 5, 15, 4 and 7). It is
-not a bound on what a given XLA version on a given device does; ``check_memory=False`` skips
-it, and :mod:`nlosjax.distributed.memory` measures the compiled programs exactly (slower: it
-compiles them).
+The estimate is meant to be conservative: every stage counts the arrays XLA keeps alive at its
+peak, rounded up (measured on CPU with XLA's compiled memory analysis: the voxel-driven
+backprojection holds about 3 copies of the transient and a few volumes, the forward model ~4.5
+volume temporaries per pair of its chunk, the Wiener solve ~3.5 padded real grids, ADMM ~8 (~9
+with TV, ~32 with TV and momentum), LCT ~3.4 and f-k ~5.8 padded grids; the model takes 3, 4 and
+5, 5, 15 (34), 4 and 7). It is not a bound on what a given XLA version on a given device does;
+``check_memory=False`` skips it, and :mod:`nlosjax.distributed.memory` measures the compiled
+programs exactly (slower: it compiles them).
 
 The limit (:func:`device_memory_limit`) is ``NLOSJAX_DEVICE_MEMORY`` when set (e.g. ``"8GB"``),
 else the device's ``bytes_limit``, else (CPU) physical memory divided among the host's
@@ -240,6 +240,11 @@ class _Model:
         ks = _kernel_shape(p.grid.shape)
         ap = _apply_shape(p.grid.shape)
         name, n_fft, n_vol = _GRAM_SOLVE[self.method]
+        if (self.method == "gram-admm" and float(opt.get("tv", 0.0) or 0.0) > 0.0
+                and opt.get("accelerate") is True):
+            # TV with momentum keeps its splits and their extrapolations on the padded grid
+            # (XLA: ~32 padded grids, against ~8 without TV and ~9 with TV alone)
+            name, n_fft = "ADMM, TV with momentum", 34
         solve = [_Array(f"padded FFT grid {fs} x {n_fft} ({name})", n_fft * F, "fft"),
                  _Array(f"kernel spectrum on the padded grid {fs}", F, "fft"),
                  _Array(f"kernel spectrum on the apply grid {ap}", p.volume(ap), "fft"),

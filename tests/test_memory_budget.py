@@ -158,6 +158,37 @@ def test_the_estimate_bounds_xla_compiled_memory():
     assert est.peak_bytes >= xla.peak_bytes
 
 
+@pytest.mark.parametrize("opts", [{}, {"tv": 0.1}, {"tv": 0.1, "accelerate": True}])
+def test_the_priors_admm_estimate_bounds_xla_compiled_memory(opts):
+    """gram-admm's solve as the method runs it (the priors' problem, ADMM in the form its
+    options pick: TV with momentum keeps the padded grid, ~4× the others)."""
+    import jax
+    import jax.numpy as jnp
+
+    from nlosjax.gram import GramOperator
+    from nlosjax.priors import make_prior
+    from nlosjax.regularized import ADMMOptions, admm_acceleration
+    from nlosjax.solvers import ADMM, solve
+    from nlosjax.wiener_priors import WienerPriorProblem
+
+    grid = nj.VolumeGrid([-0.2, -0.2, 0.2], [0.2, 0.2, 0.5], (16, 16, 12))
+    G = GramOperator(jnp.ones(B._kernel_shape(grid.shape), jnp.float32), grid.shape)
+    acc, relax = admm_acceleration(ADMMOptions(**opts))
+    solver = ADMM(rtol=1e-3, max_steps=300, mu=100.0, adapt=False, relax=relax, accelerate=acc)
+    prior = make_prior(nonneg=True, tv=opts.get("tv", 0.0))
+
+    def run(b):
+        p = WienerPriorProblem.from_gram(G, b, 1e-6, prior)
+        return p.albedo(solve(solver, p, p.wiener()).value)
+
+    b = jax.ShapeDtypeStruct(grid.shape, jnp.float32)
+    ma = jax.jit(run).lower(b).compile().memory_analysis()
+    xla = ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes
+    est = B.memory_budget(SCAN, TIME, grid, "gram-admm", {"snr": 100.0, **opts},
+                          dtype=np.float32)
+    assert dict(est.stages)["deconvolution"] >= xla, (opts, est.report(), xla)
+
+
 def test_the_phasor_estimate_bounds_xla_compiled_memory():
     """Each of the phasor's paths (confocal and per-laser RSD, the complex backprojection)."""
     import jax

@@ -36,6 +36,7 @@ from .wiener_priors import (
     admm_init,
     admm_step,
     admm_value,
+    balance_penalty,
     circular_gradient,
     circular_gradient_t,
     laplacian_symbol,
@@ -357,13 +358,7 @@ class ADMM(eqx.Module):
         scale_d = jnp.maximum(mu * nrm(y0, y1, *((y2,) if has_tv else ())), tiny)
         rp, rd = prim / scale_p, dual / scale_d
         res = jnp.maximum(rp, rd)
-        new_mu = mu
-        if self.adapt:
-            # Boyd's rule on the raw residuals, every 10th step of the first 500, so that the
-            # penalty settles and the usual convergence guarantee applies afterwards
-            go = (c["k"] % 10 == 9) & (c["k"] < 500)
-            new_mu = jnp.where(go & (rp > 10 * rd), 2 * mu,
-                               jnp.where(go & (rd > 10 * rp), mu / 2, mu))
+        new_mu = balance_penalty(c["k"], mu, rp, rd) if self.adapt else mu  # on the raw residuals
         ratio = mu / new_mu  # scaled duals y = λ/μ follow the penalty
         return {"u": u, "z0": z0, "z1": z1, "z2": z2, "y0": y0 * ratio, "y1": y1 * ratio,
                 "y2": y2 * ratio, "res": res, "mu": new_mu, "k": c["k"] + 1}

@@ -129,6 +129,13 @@ class WienerPriorProblem(eqx.Module):
         r = self.kernel_hat * jnp.fft.rfftn(u) - self.b_hat
         return 0.5 * jnp.sum(w * jnp.abs(r) ** 2) / self.lam + 0.5 * jnp.vdot(u, u).real
 
+    def data_term_hat(self, uh):
+        """:meth:`data_term` from ``u``'s ``rfftn`` coefficients ``uh`` (``½‖u‖²`` by
+        Parseval): no FFT, for a solver that has them at hand."""
+        w = _rfft_weights(self.fft_shape, uh.real.dtype)
+        return 0.5 * jnp.sum(w * (jnp.abs(self.kernel_hat * uh - self.b_hat) ** 2 / self.lam
+                                  + jnp.abs(uh) ** 2))
+
     def gradient(self, u):
         return self.value_and_grad(u)[1]
 
@@ -328,13 +335,7 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0,
         gu = circular_gradient(u)
         gr = relax * gu + (1.0 - relax) * start["z2"]
         v2 = gr + start["y2"]
-        k = jnp.asarray(tv.weight, u.dtype) / mu
-        if tv.isotropic:
-            nrm = jnp.sqrt(jnp.sum(jnp.where(inner, v2, 0.0) ** 2, axis=0, keepdims=True))
-            z2 = v2 * jnp.maximum(1.0 - k / jnp.maximum(nrm, jnp.finfo(u.dtype).tiny), 0.0)
-        else:
-            z2 = jnp.sign(v2) * jnp.maximum(jnp.abs(v2) - k, 0.0)
-        z2 = jnp.where(inner, z2, v2)
+        z2 = jnp.where(inner, _tv_split(tv, v2, inner, mu), v2)
         y2 = start["y2"] + gr - z2
         split2 = jnp.linalg.norm(jnp.where(inner, gu - z2, 0.0))
     else:
@@ -346,14 +347,10 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0,
     res = jnp.maximum(change, split)
     # the objective: the data term and ½‖u‖² by Parseval on the coefficients at hand, the
     # prior at the feasible split (no extra FFT)
-    w = _rfft_weights(f, u.dtype)
-    data = 0.5 * jnp.sum(w * (jnp.abs(K * uh - problem.b_hat) ** 2 / lam + jnp.abs(uh) ** 2))
+    data = problem.data_term_hat(uh)
     obj = data if problem.prior is None else data + problem.prior.value(z1_vol)
-    new_mu = mu
-    if adapt:  # Boyd et al. §3.4.1 on the split residual against the change, every 10th step
-        go = (c["k"] % 10 == 9) & (c["k"] < 500)
-        new_mu = jnp.where(go & (split > 10 * change), 2 * mu,
-                           jnp.where(go & (change > 10 * split), mu / 2, mu))
+    # Boyd et al. §3.4.1 on the split residual against the change
+    new_mu = balance_penalty(c["k"], mu, split, change) if adapt else mu
     ratio = mu / new_mu  # scaled duals y = λ/μ follow the penalty
     out = {"u": u, "z1": z1, "y1": y1 * ratio, "z2": z2, "y2": y2 * ratio, "res": res,
            "mu": new_mu, "obj": obj.real.astype(u.dtype), "k": c["k"] + 1}
@@ -361,6 +358,15 @@ def admm_step(problem: WienerPriorProblem, c, adapt: bool, relax: float = 1.0,
         out.update(_momentum(c, start, {"z1": z1, "y1": y1, "z2": z2, "y2": y2}, ratio,
                              mu != new_mu, moving))
     return out
+
+
+def balance_penalty(k, mu, primal, dual):
+    """Residual balancing (Boyd et al. §3.4.1) at step ``k``: the penalty ``mu`` doubles when
+    the primal residual is 10× the dual one and halves in the opposite case, every 10th step
+    of the first 500 (so that it settles and the usual convergence guarantee applies)."""
+    go = (k % 10 == 9) & (k < 500)
+    return jnp.where(go & (primal > 10 * dual), 2 * mu,
+                     jnp.where(go & (dual > 10 * primal), mu / 2, mu))
 
 
 def _restart(c, comb, mu_changed):
@@ -489,14 +495,9 @@ def _spectral_step(problem: WienerPriorProblem, c, adapt, relax, accelerate):
         w_new = relax * w_new + (1.0 - relax) * r_hat
     w_new = w_new + _embed_rfftn(corr, f)
     split = jnp.sqrt(split) / nz
-    w = _rfft_weights(f, u.dtype)
-    data = 0.5 * jnp.sum(w * (jnp.abs(K * uh - problem.b_hat) ** 2 / lam + jnp.abs(uh) ** 2))
+    data = problem.data_term_hat(uh)
     obj = data if problem.prior is None else data + problem.prior.value(z1)
-    new_mu = mu
-    if adapt:
-        go = (c["k"] % 10 == 9) & (c["k"] < 500)
-        new_mu = jnp.where(go & (split > 10 * change), 2 * mu,
-                           jnp.where(go & (change > 10 * split), mu / 2, mu))
+    new_mu = balance_penalty(c["k"], mu, split, change) if adapt else mu
     ratio = mu / new_mu
     out = {"z1": z1, "y1": y1 * ratio, "res": jnp.maximum(change, split), "mu": new_mu,
            "obj": obj.real.astype(u.dtype), "k": c["k"] + 1}
@@ -516,7 +517,7 @@ def _spectral_step(problem: WienerPriorProblem, c, adapt, relax, accelerate):
     # W − R in the pad and (W − R) + (y₁ − hy₁) on the volume (Parseval for the whole grid)
     d = (z1 - y1) - (hz - hy)
     dy = y1 - hy
-    whole = jnp.sum(w * jnp.abs(w_new - r_hat) ** 2)
+    whole = jnp.sum(_rfft_weights(f, u.dtype) * jnp.abs(w_new - r_hat) ** 2)
     comb = whole - jnp.sum(d**2) + jnp.sum((d + dy) ** 2) + jnp.sum(dy**2)
     go, beta, rest = _restart(c, comb, mu != new_mu)
     r_next = jnp.where(go, w_new + beta * (w_new - c["W"]), c["W"])

@@ -141,6 +141,16 @@ _GRAM_SOLVE = {"gram-wiener": ("Wiener solve", 4, 2), "gram-cg": ("LSMR / CG", 8
                "gram-fista": ("FISTA", 5, 10), "gram-admm": ("ADMM", 15, 10)}
 
 
+def _admm_form(opt) -> str:
+    """The ADMM form gram-admm's options lead to (:func:`nlosjax.wiener_priors.admm_form`)."""
+    from .regularized import ADMMOptions, admm_acceleration
+    from .wiener_priors import admm_form
+
+    keys = ("accelerate", "relax", "tv")
+    accelerate, _ = admm_acceleration({k: opt.get(k, getattr(ADMMOptions, k)) for k in keys})
+    return admm_form(float(opt.get("tv", ADMMOptions.tv)) > 0.0, accelerate)
+
+
 class _Model:
     """The stage model of one method on one scan; the scan's lattice is analysed once."""
 
@@ -240,8 +250,7 @@ class _Model:
         ks = _kernel_shape(p.grid.shape)
         ap = _apply_shape(p.grid.shape)
         name, n_fft, n_vol = _GRAM_SOLVE[self.method]
-        if (self.method == "gram-admm" and float(opt.get("tv", 0.0) or 0.0) > 0.0
-                and opt.get("accelerate") is True):
+        if self.method == "gram-admm" and _admm_form(opt) == "grid":
             # TV with momentum keeps its splits and their extrapolations on the padded grid
             # (XLA: ~32 padded grids, against ~8 without TV and ~9 with TV alone)
             name, n_fft = "ADMM, TV with momentum", 34

@@ -37,8 +37,8 @@ from jaxtyping import Array
 from .gram import GramOperator, wiener_filter, wiener_floor
 from .priors import TV, Prior, Sum
 
-__all__ = ["WienerPriorProblem", "split_prior", "circular_gradient", "circular_gradient_t",
-           "volume_masks", "laplacian_symbol"]
+__all__ = ["WienerPriorProblem", "split_prior", "admm_form", "circular_gradient",
+           "circular_gradient_t", "volume_masks", "laplacian_symbol"]
 
 
 def split_prior(prior) -> tuple:
@@ -236,6 +236,12 @@ RESTART_ETA = 0.999
 _SPLITS = ("z1", "y1", "z2", "y2")
 
 
+def admm_form(has_tv: bool, accelerate: bool) -> str:
+    """The form ``form="auto"`` of :func:`admm_init` picks: ``"spectral"``, except for TV with
+    momentum (``"grid"``), whose extrapolation would need TV's split in the pad."""
+    return "grid" if has_tv and accelerate else "spectral"
+
+
 def admm_init(problem: WienerPriorProblem, u0, mu, accelerate: bool = False,
               form: str = "auto"):
     """ADMM's state for ``J`` (splits ``z₁ = u`` for the separable priors, ``z₂ = ∇u`` for
@@ -256,14 +262,14 @@ def admm_init(problem: WienerPriorProblem, u0, mu, accelerate: bool = False,
     has_tv = split_prior(problem.prior)[0] is not None
     if form not in ("auto", "grid", "spectral"):
         raise ValueError(f"form: expected 'auto', 'grid' or 'spectral', got {form!r}")
-    if form == "spectral" and has_tv and accelerate:
+    if form == "spectral" and admm_form(has_tv, accelerate) == "grid":
         raise ValueError("form: 'spectral' does not combine TV with accelerate=True (the "
                          "momentum would extrapolate TV's split in the pad); use form='grid' "
                          "or accelerate=False")
     common = {"res": jnp.asarray(jnp.inf, u0.dtype), "mu": jnp.asarray(mu, u0.dtype),
               "obj": jnp.asarray(jnp.nan, u0.dtype), "k": jnp.asarray(0)}
     y1 = jnp.zeros(problem.vol_shape, u0.dtype)
-    if form == "spectral" or (form == "auto" and not (has_tv and accelerate)):
+    if (admm_form(has_tv, accelerate) if form == "auto" else form) == "spectral":
         z1 = problem.volume(u0)
         w = jnp.fft.rfftn(u0)
         c = {"W": w, "z1": z1, "y1": y1, **common}

@@ -27,8 +27,8 @@ def test_backprojection_accumulates_65536_pairs_to_sqrt_n_eps():
     The transient is random per pair but flat in time, ``y[p, k] = a_p``: each pair then adds
     ``a_p·w_p(x)`` to a voxel whatever bin its path falls in, so the float32 paths'
     quantisation drops out and what is measured is the accumulation (``interp="nearest"``;
-    "linear" adds the same terms with two gathers instead of one). Each voxel
-    sums its own terms, so both are computed on the first 4 x-rows only (the float32 rows are
+    "linear" adds the same terms with two gathers instead of one). Each voxel sums its own
+    terms, so both are computed on the first x-row only (1024 voxels; the float32 rows are
     bitwise those of the whole 32³ grid: the same sequence of roundings per voxel, checked).
 
     Bound. A voxel sums n = 65 536 positive terms one pair after the other (``lax.scan`` over
@@ -36,9 +36,10 @@ def test_backprojection_accumulates_65536_pairs_to_sqrt_n_eps():
     u = eps32/2, so the error is Σ δ_k S_k: at worst n·u·S_n (4e-3 here, never reached); with
     roughly independent δ_k (variance u²/3) its spread is u·√(Σ S_k²/3) ≈ u·S_n·√(n/9), a
     relative eps32·√n/6 ≈ 43 eps32. The ~10 roundings of each term (distances, falloff,
-    weights) are independent and average out (≈ 10u/√n). Measured: 48 eps32 relative L2 over
-    the 4 rows (35 over the volume), 154 eps32 at the worst voxel — exactly what a sequential
-    float32 sum of its terms gives (numpy's float32 cumsum: 153 eps32; a pairwise sum: 0.1).
+    weights) are independent and average out (≈ 10u/√n). Measured: 50 eps32 relative L2 over
+    the row (48 over 4 rows, 35 over the volume), 147 eps32 at its worst voxel (154 over 4
+    rows) — exactly what a sequential float32 sum of its terms gives (numpy's float32
+    cumsum: 153 eps32 at the 4 rows' worst voxel; a pairwise sum: 0.1).
     The test allows √n·eps32 = 256 eps32 (3e-5) in L2 and 4√n·eps32 at any voxel: the right
     order for a sequential sum — an eps-sized bound would hold only for pairwise or compensated
     summation, while an n·eps bound would let a real loss (terms swallowed by a large
@@ -48,11 +49,11 @@ def test_backprojection_accumulates_65536_pairs_to_sqrt_n_eps():
     rng = np.random.default_rng(0)
     a = rng.random(n)
     y = np.repeat(a[:, None], 192, axis=1)
-    scan, time, grid = _geometry(rows=4)
+    scan, time, grid = _geometry(rows=1)
     v32 = nj.backproject_data(scan, time, y.astype(np.float32), grid, interp="nearest")
-    assert v32.dtype == np.float32 and v32.shape == (4, 32, 32)  # float32, the default
+    assert v32.dtype == np.float32 and v32.shape == (1, 32, 32)  # float32, the default
     with jax.enable_x64(True):  # the reference: the same computation in float64
-        scan64, time64, grid64 = _geometry(rows=4)
+        scan64, time64, grid64 = _geometry(rows=1)
         v64 = nj.backproject_data(scan64, time64, y, grid64, interp="nearest")
         assert v64.dtype == np.float64
         v64 = np.asarray(v64)

@@ -441,12 +441,17 @@ def _objective(solver, problem, x):
     return problem.objective(x)
 
 
+@eqx.filter_jit
 def solve(solver, problem: LeastSquares, x0=None, *, unroll: bool = False) -> Solution:
     """Run ``solver`` on ``problem`` from ``x0`` (zeros by default).
 
     ``unroll=False``: ``lax.while_loop`` (stops at the rule; forward-mode and implicit
     differentiation only). ``unroll=True``: ``lax.scan`` over ``max_steps`` with the updates
     frozen once the rule is met, so reverse-mode autodiff runs through every iteration.
+
+    Compiled once per structure of ``(solver, problem, x0)`` (``equinox.filter_jit``: arrays
+    traced, everything else static), so a sweep of weights or right-hand sides called eagerly
+    reuses one program; an eager loop would be traced and compiled again on every call.
     """
     dtype = problem.dtype if isinstance(problem, WienerPriorProblem) else problem.b.dtype
     x0 = jnp.zeros(problem.x_shape, dtype) if x0 is None else x0

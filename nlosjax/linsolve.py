@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
@@ -16,6 +17,15 @@ def _norm(x):
     m = jnp.max(jnp.abs(x))
     ms = jnp.where((m > 0) & jnp.isfinite(m), m, 1.0)
     return jnp.linalg.norm(x / ms) * ms
+
+
+def _no_tangents(options):
+    """``options`` with gradients stopped at every array leaf. The start point and the
+    preconditioner change the path to the solution, not the solution, so its derivative (lineax
+    differentiates the solve implicitly) has no term in them; lineax refuses options that
+    carry tangents (a start or preconditioner computed from the data, under ``jax.grad``)."""
+    return jax.tree_util.tree_map(lambda a: jax.lax.stop_gradient(a) if eqx.is_array(a) else a,
+                                  options)
 
 
 def cg_normal(normal_op, rhs, *, rtol=1e-4, max_steps=50, x0=None, preconditioner=None):
@@ -60,7 +70,7 @@ def cg_normal(normal_op, rhs, *, rtol=1e-4, max_steps=50, x0=None, preconditione
     if preconditioner is not None:
         options["preconditioner"] = lx.FunctionLinearOperator(
             lambda v: preconditioner(v) * scale, struct, tags=lx.positive_semidefinite_tag)
-    sol = lx.linear_solve(op, bhat, solver, options=options, throw=False)
+    sol = lx.linear_solve(op, bhat, solver, options=_no_tangents(options), throw=False)
     # a CG breakdown (loss of positivity in finite precision) gives non-finite values: return
     # the start point instead, flagged, never NaN/Inf
     breakdown = ~jnp.all(jnp.isfinite(sol.value))
@@ -123,7 +133,7 @@ def lsmr(A, b, x_like, *, rtol=1e-4, max_steps=50, x0=None):
     # dtypes on float32 problems
     solver = lx.LSMR(rtol=jnp.asarray(rtol, b.dtype), atol=jnp.asarray(0.0, b.dtype),
                      max_steps=max_steps)
-    sol = lx.linear_solve(op, b / bsafe, solver, options=options, throw=False)
+    sol = lx.linear_solve(op, b / bsafe, solver, options=_no_tangents(options), throw=False)
     breakdown = ~jnp.all(jnp.isfinite(sol.value))
     start = jnp.zeros_like(x_like) if x0 is None else options["y0"]
     y = jnp.where(breakdown, start, sol.value)

@@ -413,6 +413,25 @@ def test_cg_normal_against_dense_solve_and_honest_flag():
     assert np.all(np.asarray(z) == 0) and bool(zinfo["converged"])
 
 
+@pytest.mark.float64  # the derivative of a solve converged to 1e-12, against its closed form
+def test_cg_normal_differentiates_with_a_start_and_preconditioner_from_the_data():
+    """gram-cg starts from and preconditions with quantities computed from the data; under
+    ``jax.grad`` those carry tangents, which lineax refuses in a solve's options. They do not
+    change the solution: d/db of ``v·N⁻¹b`` is ``N⁻¹v`` whatever the start and preconditioner."""
+    A = RNG.random((30, 12))
+    N = jnp.asarray(A.T @ A)
+    v = jnp.asarray(RNG.normal(size=12))
+    d = jnp.diag(N)
+
+    def loss(b):
+        x, _ = cg_normal(lambda u: N @ u, b, rtol=1e-12, max_steps=200, x0=0.5 * b / d,
+                         preconditioner=lambda u: u * jnp.max(jnp.abs(b)) / d)
+        return jnp.vdot(v, x)
+
+    b = jnp.asarray(RNG.random(12))
+    np.testing.assert_allclose(np.asarray(jax.grad(loss)(b)), np.linalg.solve(N, v), rtol=1e-8)
+
+
 def test_gram_cg_solves_p2_for_its_own_operator():
     k = kernels.sampled_kernel(SCAN, TIME, GRID, cache=False)
     G = k.operator(GRID)

@@ -33,7 +33,7 @@ from .measurement import Measurement
 from .operators import SINGLE_DEVICE, Operators
 from .options import MethodOptions
 from .reconstruction import register_method
-from .typed import ExtendedFloat
+from .typed import ExtendedFloat, PositiveInt
 
 __all__ = ["cg_normal", "gram_kernel", "wiener", "wiener_lambda", "lambda_info", "gram_cg",
            "full_cg"]
@@ -233,7 +233,7 @@ class GramOptions(MethodOptions):
     kernel: Literal["sampled", "fitted", "analytic"] | Kernel = "sampled"
     fast_bp: bool | Literal["auto"] = "auto"
     kernel_options: dict[str, Any] | None = None
-    pair_chunk: int | None = None
+    pair_chunk: PositiveInt | None = None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -348,7 +348,7 @@ class FullOptions(MethodOptions):
     interp: Literal["nearest", "linear"] = "linear"
     rtol: float = 1e-4
     max_steps: int = 50
-    pair_chunk: int | None = None
+    pair_chunk: PositiveInt | None = None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -31,6 +31,7 @@ from .lattice import find_lattice, nearest_lattice, proxy_nodes
 from .measurement import Measurement
 from .operators import SINGLE_DEVICE
 from .options import MethodOptions
+from .typed import PositiveInt
 
 __all__ = ["Reconstruction", "register_method", "METHODS", "OPTIONS", "method_names",
            "options_class", "options_of", "BPOptions", "FBPOptions",
@@ -160,7 +161,7 @@ class BPOptions(MethodOptions):
     falloff: bool = False
     interp: Literal["nearest", "linear"] = "linear"
     cosines: bool = False
-    pair_chunk: int | None = None
+    pair_chunk: PositiveInt | None = None
 
     def operator_options(self) -> dict:
         """The options of :func:`nlosjax.backproject` among these."""

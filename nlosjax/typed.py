@@ -23,10 +23,12 @@ from collections.abc import Mapping
 from typing import Annotated, Any, Literal
 
 __all__ = ["FieldError", "build", "convert", "field", "describe", "type_name",
-           "numeric_string", "numbers_in", "ExtendedFloat"]
+           "numeric_string", "numbers_in", "ExtendedFloat", "PositiveInt"]
 
 #: a number that may also be ±inf (not NaN), e.g. ``snr=inf`` asking for no regularisation
 ExtendedFloat = Annotated[float, "extended"]
+#: an integer ≥ 1 (a chunk size, a count): checked where the options are made, before any run
+PositiveInt = Annotated[int, "positive"]
 
 
 class FieldError(ValueError):
@@ -123,6 +125,8 @@ def type_name(tp) -> str:
         return "null"
     if tp == ExtendedFloat:
         return "a number (or inf)"
+    if tp == PositiveInt:
+        return "a positive integer"
     if tp is Any:
         return "any value"
     if tp in (int, float, bool, str):
@@ -156,6 +160,11 @@ def convert(value, tp, key: str, error=FieldError):
         if isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isinf(v):
             return float(v)
         return convert(value, float, key, error)
+    if tp == PositiveInt:
+        v = convert(value, int, key, error)
+        if v < 1:
+            raise error(key, f"expected a positive integer, got {v}")
+        return v
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
     if tp is Any:

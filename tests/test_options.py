@@ -59,6 +59,24 @@ def test_options_read_as_a_mapping_and_check_what_they_are_given():
         o["nosuch"]
 
 
+def test_a_chunk_size_below_one_is_refused_where_the_options_are_made():
+    """``pair_chunk`` is checked with the options, before any run: every method that takes it
+    refuses 0 and −1 naming the option, whatever path the plan would take (the fast confocal
+    backprojection, which has no pair loop, had run with ``pair_chunk=-1``)."""
+    takers = [n for n in reconstruction.method_names()
+              if "pair_chunk" in reconstruction.OPTIONS[n].names()]
+    assert {"bp", "gram-wiener", "full-cg"} <= set(takers)
+    for name in takers:
+        cls = reconstruction.OPTIONS[name]
+        assert cls.of(pair_chunk=7).pair_chunk == 7 and cls.of(pair_chunk=None).pair_chunk is None
+        for bad in (0, -1):
+            with pytest.raises(ValueError, match=rf"{name}'?: pair_chunk: expected a positive "
+                                                 rf"integer, got {bad}"):
+                cls.of(pair_chunk=bad)
+    with pytest.raises(ValueError, match="pair_chunk: expected a positive integer"):
+        nj.reconstruct(_capture(), GRID, "bp", pair_chunk=-1)
+
+
 def test_info_options_is_the_complete_options_instance():
     m = _capture()
     for method, given in (("bp", {}), ("fbp", {"filter": "log"}),

@@ -27,8 +27,9 @@ from nlosjax.config import batch, cluster, schema  # noqa: E402
 TINY_REF = TINY.replace("metrics: {gt_points: 500}",
                         "metrics: {gt_points: 500, reference: {method: bp, options: {falloff: "
                         "true}}}")
-#: 6 runs of the cheapest method; the two ``bogus`` ones fail in their own code
-SWEEP = ("methods: [{method: bp, sweep: {interp: [linear, nearest, bogus], "
+#: 6 runs of a cheap method; the two with ``snr = -1`` fail in their own code (an option of
+#: the right type, which the config accepts, refused where the run checks it)
+SWEEP = ("methods: [{method: lct, sweep: {snr: [0.1, 1.0, -1.0], "
          "falloff: [false, true]}}]\n")
 #: 4 runs that all finish
 GOOD = "methods: [{method: bp, sweep: {interp: [linear, nearest], falloff: [false, true]}}]\n"
@@ -68,7 +69,7 @@ def sweep(tmp_path_factory, client):
 @pytest.mark.slow  # the 6-run sweep locally and on the cluster: 25-34 s on 2 cores
 def test_cluster_sweep_gives_the_local_results(sweep):
     cfg, root, local, dist = sweep
-    # the two bogus runs, recorded not raised: exit status 1 (FAILED), whatever their number
+    # the two snr = -1 runs, recorded not raised: exit status 1 (FAILED), whatever their number
     assert local.exit_code == dist.exit_code == ExitCode.FAILED
     assert local.n_failed == dist.n_failed == 2
     assert [(r.run_id, r.status) for r in dist.runs] == [(r.run_id, r.status)

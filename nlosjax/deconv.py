@@ -318,7 +318,7 @@ class GramCGOptions(GramOptions):
     """
 
     rtol: float = 1e-2
-    max_steps: int = 50
+    max_steps: PositiveInt = 50
     solver: Literal["lsmr", "cg"] = "lsmr"
     warm_start: Literal["wiener"] | None = "wiener"
     snr: ExtendedFloat | Literal["gcv"] = "gcv"
@@ -347,7 +347,7 @@ class FullOptions(MethodOptions):
 
     interp: Literal["nearest", "linear"] = "linear"
     rtol: float = 1e-4
-    max_steps: int = 50
+    max_steps: PositiveInt = 50
     pair_chunk: PositiveInt | None = None
 
 

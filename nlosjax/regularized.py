@@ -39,7 +39,7 @@ from .options import MethodOptions
 from .priors import make_prior
 from .reconstruction import register_method
 from .solvers import ADMM, FISTA, MLEM, LeastSquares, implicit_solve, power_iteration, solve
-from .typed import ExtendedFloat
+from .typed import ExtendedFloat, PositiveInt
 from .wiener_priors import WienerPriorProblem
 
 __all__ = ["FullOperator", "PoissonProblem", "normalised_problem", "solve_regularised",
@@ -153,9 +153,10 @@ def prior_solver(method: str, opts) -> tuple:
     with the methods' keywords): the one place both the eager run and the plan build them."""
     if method == "gram-fista":
         stepsize = opts["stepsize"]
-        if stepsize not in ("power", "backtracking") and not isinstance(stepsize, int | float):
-            raise ValueError(f"stepsize: expected 'power', 'backtracking' or a number, got "
-                             f"{stepsize!r}")
+        if stepsize not in ("power", "backtracking") and not (
+                isinstance(stepsize, int | float) and stepsize > 0):
+            raise ValueError(f"stepsize: expected 'power', 'backtracking' or a positive number, "
+                             f"got {stepsize!r}")
         solver = FISTA(rtol=_check_positive("rtol", opts["rtol"]),
                        max_steps=int(opts["max_steps"]), stepsize=stepsize)
         tv_iterations = opts["tv_iterations"]
@@ -358,7 +359,7 @@ class PriorTerms(MethodOptions):
     l1: float = 0.0
     tv: float = 0.0
     tv_isotropic: bool = True
-    tv_iterations: int = 30
+    tv_iterations: PositiveInt = 30
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -382,7 +383,7 @@ class FISTAOptions(PriorOptions):
     ``stepsize`` (``"power"``, ``"backtracking"`` or a number)."""
 
     rtol: float = 1e-4
-    max_steps: int = 200
+    max_steps: PositiveInt = 200
     stepsize: float | Literal["power", "backtracking"] = "power"
 
 
@@ -395,7 +396,7 @@ class ADMMOptions(PriorOptions):
     TV, over-relaxation by 1.8 with it."""
 
     rtol: float = 1e-3
-    max_steps: int = 300
+    max_steps: PositiveInt = 300
     mu: float = 100.0
     adapt: bool = False
     accelerate: bool | Literal["auto"] = "auto"

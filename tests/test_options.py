@@ -59,22 +59,36 @@ def test_options_read_as_a_mapping_and_check_what_they_are_given():
         o["nosuch"]
 
 
-def test_a_chunk_size_below_one_is_refused_where_the_options_are_made():
-    """``pair_chunk`` is checked with the options, before any run: every method that takes it
-    refuses 0 and −1 naming the option, whatever path the plan would take (the fast confocal
-    backprojection, which has no pair loop, had run with ``pair_chunk=-1``)."""
-    takers = [n for n in reconstruction.method_names()
-              if "pair_chunk" in reconstruction.OPTIONS[n].names()]
-    assert {"bp", "gram-wiener", "full-cg"} <= set(takers)
-    for name in takers:
+@pytest.mark.parametrize("option, takers", [
+    ("pair_chunk", {"bp", "fbp", "gram-wiener", "gram-cg", "gram-admm", "full-cg"}),
+    ("max_steps", {"gram-cg", "gram-fista", "gram-admm", "full-cg", "full-fista",
+                   "full-poisson"}),
+    ("tv_iterations", {"gram-fista", "gram-admm", "full-fista"})])
+def test_a_count_below_one_is_refused_where_the_options_are_made(option, takers):
+    """Chunk sizes and step counts are checked with the options, before any run: every method
+    that takes one refuses 0 and −1 naming the option, whatever path the plan would take. (The
+    fast confocal backprojection, which has no pair loop, had run with ``pair_chunk=-1``;
+    ``gram-cg`` had run one step with ``max_steps=-1``; ``max_steps=0`` had raised an
+    IndexError from the objective history.)"""
+    found = {n for n in reconstruction.method_names()
+             if option in reconstruction.OPTIONS[n].names()}
+    assert takers <= found
+    for name in found:
         cls = reconstruction.OPTIONS[name]
-        assert cls.of(pair_chunk=7).pair_chunk == 7 and cls.of(pair_chunk=None).pair_chunk is None
+        assert cls.of(**{option: 7})[option] == 7
         for bad in (0, -1):
-            with pytest.raises(ValueError, match=rf"{name}'?: pair_chunk: expected a positive "
+            with pytest.raises(ValueError, match=rf"{name}'?: {option}: expected a positive "
                                                  rf"integer, got {bad}"):
-                cls.of(pair_chunk=bad)
-    with pytest.raises(ValueError, match="pair_chunk: expected a positive integer"):
-        nj.reconstruct(_capture(), GRID, "bp", pair_chunk=-1)
+                cls.of(**{option: bad})
+    method = {"pair_chunk": "bp", "max_steps": "gram-cg", "tv_iterations": "gram-admm"}[option]
+    with pytest.raises(ValueError, match=f"{option}: expected a positive integer"):
+        nj.reconstruct(_capture(), GRID, method, **{option: -1})
+
+
+def test_fista_refuses_a_step_size_that_is_not_positive():
+    with pytest.raises(ValueError, match="stepsize: expected 'power', 'backtracking' or a "
+                                         "positive number, got -1.0"):
+        nj.reconstruct(_capture(), GRID, "gram-fista", stepsize=-1.0)
 
 
 def test_info_options_is_the_complete_options_instance():

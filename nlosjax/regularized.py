@@ -380,7 +380,7 @@ class PriorOptions(GramOptions, PriorTerms):
 @dataclasses.dataclass(frozen=True, eq=False)
 class FISTAOptions(PriorOptions):
     """Options of ``gram-fista``: :class:`PriorOptions` and FISTA's ``rtol``, ``max_steps``,
-    ``stepsize`` (``"power"``, ``"backtracking"`` or a number)."""
+    ``stepsize`` (``"power"``, ``"backtracking"`` or a positive number)."""
 
     rtol: float = 1e-4
     max_steps: PositiveInt = 200

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 from typing import Any, Literal
 
 import jax
@@ -44,6 +45,20 @@ def _info(d):
                 else float(v)) for k, v in d.items()}
 
 
+def _check_kernel_options(kernel, fn, opts, set_by_method):
+    """``kernel_options`` are keywords of the kernel's function (``fn``) that the method does
+    not set itself: an unknown or a method-set key raises naming both lists."""
+    keywords = [n for n, p in inspect.signature(fn).parameters.items()
+                if p.kind is inspect.Parameter.KEYWORD_ONLY]
+    # ``windows`` is the PSF backend, which the plan chooses (never a user's option)
+    takes = sorted(set(keywords) - set(set_by_method) - {"windows"})
+    bad = sorted(set(opts) - set(takes))
+    if bad:
+        raise ValueError(f"kernel_options: the {kernel!r} kernel does not take {bad} there; it "
+                         f"takes {takes} ({sorted(set_by_method)} are the method's own "
+                         f"options)")
+
+
 def gram_kernel(meas: Measurement, grid: VolumeGrid, kernel, *, falloff, interp,
                 kernel_options=None, pair_chunk=None, windows=None) -> Kernel:
     """Resolve ``kernel`` ("sampled", "fitted", "analytic" or a :class:`Kernel`) for this
@@ -53,12 +68,15 @@ def gram_kernel(meas: Measurement, grid: VolumeGrid, kernel, *, falloff, interp,
         return kernel
     opts = dict(kernel_options or {})
     if kernel == "sampled":
+        _check_kernel_options(kernel, sampled_kernel, opts, ("falloff", "interp", "pair_chunk"))
         return sampled_kernel(meas.scan, meas.time, grid, falloff=falloff, interp=interp,
                               pair_chunk=pair_chunk, windows=windows, **opts)
     if kernel == "analytic":
+        _check_kernel_options(kernel, analytic_kernel, opts, ("falloff", "interp"))
         return analytic_kernel(meas.scan, meas.time, grid, falloff=falloff, interp=interp,
                                **opts)
     if kernel == "fitted":
+        _check_kernel_options(kernel, fitted_kernel, opts, ("falloff", "interp", "pair_chunk"))
         return fitted_kernel(meas.scan, meas.time, grid, falloff=falloff, interp=interp,
                              pair_chunk=pair_chunk, **opts)
     raise ValueError(f"kernel: expected 'sampled', 'fitted', 'analytic' or a "

@@ -178,9 +178,15 @@ def _bp(meas, grid, opts: BPOptions, *, timer, operators=SINGLE_DEVICE):
 
 def filter_options(filter, sigma, grid: VolumeGrid) -> tuple[dict, float | None]:
     """``(options for apply_filter, sigma used)`` of fbp's ``filter``; the ``log`` filter's
-    scale defaults to two voxels (m). Raises naming ``filter`` when it is unknown."""
+    scale defaults to two voxels (m). Raises naming ``filter`` when it is unknown, and
+    ``sigma`` when it is given to a filter that has no scale or is not positive."""
     if filter not in FILTERS:
         raise ValueError(f"filter: expected one of {sorted(FILTERS)}, got {filter!r}")
+    if sigma is not None and filter != "log":
+        raise ValueError(f"sigma: only filter='log' takes a scale; filter={filter!r} has none "
+                         f"(got sigma={sigma})")
+    if sigma is not None and not (np.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"sigma: expected a positive scale in metres, got {sigma}")
     if filter == "log" and sigma is None:
         sigma = 2.0 * float(np.min(np.asarray(grid.voxel_size)))
     return ({} if sigma is None else {"sigma": sigma}), sigma

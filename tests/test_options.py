@@ -119,3 +119,22 @@ def test_falloff_means_the_model_falloff_and_lct_scaling_has_its_own_keyword():
         radiometric_power(True, "shiny")
     opts = reconstruction.OPTIONS["lct"].of()
     assert opts.falloff is True and opts.radiometric == "auto"
+
+
+def test_options_a_method_cannot_use_are_refused_naming_them():
+    """A ``sigma`` for a filter without a scale, and ``kernel_options`` that the kernel's
+    function does not take (or that the method sets itself), had raised TypeErrors from deep
+    inside (``laplacian() got an unexpected keyword argument 'sigma'``)."""
+    m = _capture()
+    with pytest.raises(ValueError, match="sigma: only filter='log' takes a scale; "
+                                         "filter='laplacian' has none"):
+        nj.reconstruct(m, GRID, "fbp", sigma=0.02)
+    with pytest.raises(ValueError, match="sigma: expected a positive scale in metres, got -1"):
+        nj.reconstruct(m, GRID, "fbp", filter="log", sigma=-1.0)
+    with pytest.raises(ValueError, match=r"kernel_options: the 'sampled' kernel does not take "
+                                         r"\['bogus'\] there; it takes \['cache', .*'n_samples'"):
+        nj.reconstruct(m, GRID, "gram-wiener", kernel_options={"bogus": 1})
+    with pytest.raises(ValueError, match=r"does not take \['falloff'\] there.*the method's own"):
+        nj.reconstruct(m, GRID, "gram-wiener", kernel_options={"falloff": True})
+    with pytest.raises(ValueError, match=r"the 'fitted' kernel does not take \['n_samples'\]"):
+        nj.reconstruct(m, GRID, "gram-wiener", kernel="fitted", kernel_options={"n_samples": 2})

@@ -138,3 +138,16 @@ def test_options_a_method_cannot_use_are_refused_naming_them():
         nj.reconstruct(m, GRID, "gram-wiener", kernel_options={"falloff": True})
     with pytest.raises(ValueError, match=r"the 'fitted' kernel does not take \['n_samples'\]"):
         nj.reconstruct(m, GRID, "gram-wiener", kernel="fitted", kernel_options={"n_samples": 2})
+
+
+@pytest.mark.parametrize("method", ["fk", "lct", "phasor"])
+def test_fft_baselines_take_float32_or_float64_only(method):
+    """``dtype`` names what the FFTs take (float16 had reached JAX's rfft, whose error names
+    no option), and refuses integers."""
+    m = _capture()
+    for bad in ("float16", "bfloat16"):
+        with pytest.raises(ValueError, match=f"dtype: expected float32 or float64 .*got {bad}"):
+            nj.reconstruct(m, GRID, method, dtype=bad)
+    with pytest.raises(ValueError, match="dtype: expected a floating dtype, got int32"):
+        nj.reconstruct(m, GRID, method, dtype="int32")
+    assert np.asarray(nj.reconstruct(m, GRID, method, dtype="float32").albedo).dtype == np.float32

@@ -147,6 +147,8 @@ def resolve_dtype(data, dtype, default=jnp.float32):
     dt = jnp.dtype(default if dtype is None else dtype)
     if not jnp.issubdtype(dt, jnp.floating):
         raise ValueError(f"dtype: expected a floating dtype, got {dt}")
+    if dt not in (jnp.float32, jnp.float64):  # what XLA's FFTs take
+        raise ValueError(f"dtype: expected float32 or float64 (the FFTs take no other), got {dt}")
     if dt == jnp.float64 and not jax.config.jax_enable_x64:
         raise ValueError("dtype: float64 needs jax.config.update('jax_enable_x64', True)")
     return dt

@@ -147,8 +147,12 @@ def focus_measure(volume):
     scalar array
     """
     v = jnp.maximum(volume, 0)
-    k = jnp.asarray([1.0, 4.0, 6.0, 4.0, 1.0], v.dtype) / 16
-    u = jax.scipy.signal.convolve(v, k[None, None, :], mode="same")
+    k = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16
+    # zero-padded "same" convolution along z, written out: jax.scipy.signal.convolve refuses a
+    # volume with fewer depth slices than the kernel has taps
+    n = v.shape[2]
+    p = jnp.pad(v, ((0, 0), (0, 0), (2, 2)))
+    u = sum(float(k[i]) * p[:, :, i:i + n] for i in range(5))
     u2 = jnp.square(u)
     s2 = jnp.sum(u2)
     return u2.size * jnp.sum(jnp.square(u2)) / jnp.where(s2 > 0, s2 * s2, 1.0)

@@ -66,6 +66,11 @@ def test_focus_measure_is_scale_invariant_and_counts_a_single_voxel():
     # the negative lobes do not count
     assert float(tuning.focus_measure(v - 0.5 * v.at[1, 2, 4].set(0).at[2, 2, 4].set(1))) \
         == pytest.approx(float(tuning.focus_measure(v)), rel=1e-6)
+    # fewer depth slices than the binomial has taps (jax.scipy.signal.convolve refused them):
+    # a constant 3-slice volume, the binomial cut at both faces
+    u = np.r_[11, 14, 11] / 16.0
+    assert float(tuning.focus_measure(jnp.ones((2, 2, 3)))) == pytest.approx(
+        12 * 4 * np.sum(u ** 4) / (4 * np.sum(u ** 2)) ** 2, rel=1e-5)
 
 
 @pytest.mark.float64

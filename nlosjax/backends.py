@@ -135,6 +135,10 @@ def _required(fn):  # one object, so the kernel cache's key names one backend
     return functools.partial(fn, required=True)
 
 
+#: the kernel options the plan reads itself (:func:`kernel_backend`); the rest go to the kernel
+PLAN_KERNEL_OPTIONS = ("fast_bp", "lattice_proxy")
+
+
 def kernel_backend(kernel_options) -> tuple[dict, object]:
     """``(kernel options without the plan's own, the PSF windows they ask for)``: the plan
     reads ``fast_bp`` (the PSFs' backend) and ``lattice_proxy`` (the calibration scan,

@@ -45,38 +45,44 @@ def _info(d):
                 else float(v)) for k, v in d.items()}
 
 
-def _check_kernel_options(kernel, fn, opts, set_by_method):
+def _check_kernel_options(kernel, fn, opts, set_by_method, plan_options=()):
     """``kernel_options`` are keywords of the kernel's function (``fn``) that the method does
-    not set itself: an unknown or a method-set key raises naming both lists."""
+    not set itself: an unknown or a method-set key raises naming both lists (and the keys the
+    plan has read and removed before, ``plan_options``)."""
     keywords = [n for n, p in inspect.signature(fn).parameters.items()
                 if p.kind is inspect.Parameter.KEYWORD_ONLY]
     # ``windows`` is the PSF backend, which the plan chooses (never a user's option)
     takes = sorted(set(keywords) - set(set_by_method) - {"windows"})
     bad = sorted(set(opts) - set(takes))
     if bad:
+        plan = f"; the plan reads {sorted(plan_options)}" if plan_options else ""
         raise ValueError(f"kernel_options: the {kernel!r} kernel does not take {bad} there; it "
                          f"takes {takes} ({sorted(set_by_method)} are the method's own "
-                         f"options)")
+                         f"options{plan})")
 
 
 def gram_kernel(meas: Measurement, grid: VolumeGrid, kernel, *, falloff, interp,
-                kernel_options=None, pair_chunk=None, windows=None) -> Kernel:
+                kernel_options=None, pair_chunk=None, windows=None,
+                plan_options=()) -> Kernel:
     """Resolve ``kernel`` ("sampled", "fitted", "analytic" or a :class:`Kernel`) for this
     geometry; ``windows``: the sampled kernel's PSF backend (:func:`nlosjax.gram.psf_stack`),
-    chosen above the core."""
+    chosen above the core; ``plan_options``: the kernel options the caller has already read
+    and removed (named when an unknown one is refused)."""
     if isinstance(kernel, Kernel):
         return kernel
     opts = dict(kernel_options or {})
     if kernel == "sampled":
-        _check_kernel_options(kernel, sampled_kernel, opts, ("falloff", "interp", "pair_chunk"))
+        _check_kernel_options(kernel, sampled_kernel, opts, ("falloff", "interp", "pair_chunk"),
+                              plan_options)
         return sampled_kernel(meas.scan, meas.time, grid, falloff=falloff, interp=interp,
                               pair_chunk=pair_chunk, windows=windows, **opts)
     if kernel == "analytic":
-        _check_kernel_options(kernel, analytic_kernel, opts, ("falloff", "interp"))
+        _check_kernel_options(kernel, analytic_kernel, opts, ("falloff", "interp"), plan_options)
         return analytic_kernel(meas.scan, meas.time, grid, falloff=falloff, interp=interp,
                                **opts)
     if kernel == "fitted":
-        _check_kernel_options(kernel, fitted_kernel, opts, ("falloff", "interp", "pair_chunk"))
+        _check_kernel_options(kernel, fitted_kernel, opts, ("falloff", "interp", "pair_chunk"),
+                              plan_options)
         return fitted_kernel(meas.scan, meas.time, grid, falloff=falloff, interp=interp,
                              pair_chunk=pair_chunk, **opts)
     raise ValueError(f"kernel: expected 'sampled', 'fitted', 'analytic' or a "

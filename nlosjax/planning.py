@@ -688,7 +688,7 @@ def _kernel_capture(meas, grid, opts, info):
 
 
 def _plan_kernel(meas, grid, opts, arrays, info):
-    from .backends import kernel_backend, psf_route
+    from .backends import PLAN_KERNEL_OPTIONS, kernel_backend, psf_route
     from .deconv import gram_kernel, kernel_summary
 
     t = _time.perf_counter()
@@ -700,7 +700,8 @@ def _plan_kernel(meas, grid, opts, arrays, info):
             (opts.get("kernel_options") or {}).get("fast_bp", "auto"), bool(opts["falloff"]))
     k = gram_kernel(capture, grid, opts["kernel"],
                     falloff=bool(opts["falloff"]), interp=opts["interp"], kernel_options=kopts,
-                    pair_chunk=opts.get("pair_chunk"), windows=windows)
+                    pair_chunk=opts.get("pair_chunk"), windows=windows,
+                    plan_options=PLAN_KERNEL_OPTIONS)
     G = jax.block_until_ready(k.operator(grid, dtype=meas.data.dtype))
     info["time_kernel_s"] = _time.perf_counter() - t
     arrays["G"] = G

@@ -138,6 +138,11 @@ def test_options_a_method_cannot_use_are_refused_naming_them():
         nj.reconstruct(m, GRID, "gram-wiener", kernel_options={"falloff": True})
     with pytest.raises(ValueError, match=r"the 'fitted' kernel does not take \['n_samples'\]"):
         nj.reconstruct(m, GRID, "gram-wiener", kernel="fitted", kernel_options={"n_samples": 2})
+    # the plan's own kernel options are named too (a typo of one is caught)
+    with pytest.raises(ValueError, match=r"\['lattice_proxi'\].*the plan reads \['fast_bp', "
+                                         r"'lattice_proxy'\]"):
+        nj.reconstruct(m, GRID, "gram-wiener", kernel_options={"lattice_proxi": False})
+    nj.reconstruct(m, GRID, "gram-wiener", kernel_options={"lattice_proxy": False})
 
 
 @pytest.mark.parametrize("method", ["fk", "lct", "phasor"])

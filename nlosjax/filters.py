@@ -15,7 +15,7 @@ from . import _validate as V
 from .geometry import VolumeGrid
 
 __all__ = ["FILTERS", "laplacian", "depth_second_difference", "laplacian_of_gaussian",
-           "apply_filter"]
+           "apply_filter", "check_sigma"]
 
 
 def _check_volume(vol):
@@ -82,6 +82,14 @@ def _conv_axis(vol, k, axis):
     return out
 
 
+def check_sigma(sigma) -> float:
+    """``sigma`` as a float, or a ValueError naming it unless it is a positive scale (m)."""
+    sigma = float(sigma)
+    if not np.isfinite(sigma) or sigma <= 0:
+        raise ValueError(f"sigma: expected a positive scale in metres, got {sigma}")
+    return sigma
+
+
 def laplacian_of_gaussian(vol, grid: VolumeGrid, sigma: float, *, negate: bool = True):
     """Laplacian of Gaussian with scale ``sigma`` in **metres** (result in 1/m² units).
 
@@ -95,9 +103,7 @@ def laplacian_of_gaussian(vol, grid: VolumeGrid, sigma: float, *, negate: bool =
                          "(metres) to voxels")
     if vol.shape != grid.shape:
         raise ValueError(f"volume: shape {tuple(vol.shape)} does not match grid.shape {grid.shape}")
-    sigma = float(sigma)
-    if not np.isfinite(sigma) or sigma <= 0:
-        raise ValueError(f"sigma: expected a positive scale in metres, got {sigma}")
+    sigma = check_sigma(sigma)
     h = np.asarray(grid.voxel_size, dtype=np.float64)
     gs, g2s = zip(*(_gauss_kernels(sigma / h[a], vol.dtype) for a in range(3)), strict=True)
     smooth = [_conv_axis, _conv_axis, _conv_axis]

@@ -18,7 +18,7 @@ from typing import Any, Literal
 import jax
 import numpy as np
 
-from .filters import FILTERS, apply_filter
+from .filters import FILTERS, apply_filter, check_sigma
 from .geometry import Scan, VolumeGrid
 from .grids import (
     bin_data,
@@ -185,8 +185,8 @@ def filter_options(filter, sigma, grid: VolumeGrid) -> tuple[dict, float | None]
     if sigma is not None and filter != "log":
         raise ValueError(f"sigma: only filter='log' takes a scale; filter={filter!r} has none "
                          f"(got sigma={sigma})")
-    if sigma is not None and not (np.isfinite(sigma) and sigma > 0):
-        raise ValueError(f"sigma: expected a positive scale in metres, got {sigma}")
+    if sigma is not None:  # before the backprojection, not after it in the filter
+        check_sigma(sigma)
     if filter == "log" and sigma is None:
         sigma = 2.0 * float(np.min(np.asarray(grid.voxel_size)))
     return ({} if sigma is None else {"sigma": sigma}), sigma

@@ -47,18 +47,18 @@ def _info(d):
 
 def _check_kernel_options(kernel, fn, opts, set_by_method, plan_options=()):
     """``kernel_options`` are keywords of the kernel's function (``fn``) that the method does
-    not set itself: an unknown or a method-set key raises naming both lists (and the keys the
-    plan has read and removed before, ``plan_options``)."""
+    not set itself (``set_by_method``, the keywords it passes): an unknown or a method-set key
+    raises naming both lists (and the keys the plan has read and removed, ``plan_options``)."""
     keywords = [n for n, p in inspect.signature(fn).parameters.items()
                 if p.kind is inspect.Parameter.KEYWORD_ONLY]
-    # ``windows`` is the PSF backend, which the plan chooses (never a user's option)
-    takes = sorted(set(keywords) - set(set_by_method) - {"windows"})
+    takes = sorted(set(keywords) - set(set_by_method))
     bad = sorted(set(opts) - set(takes))
     if bad:
+        # ``windows`` is the PSF backend, which the plan chooses (never a user's option)
+        own = sorted(set(set_by_method) - {"windows"})
         plan = f"; the plan reads {sorted(plan_options)}" if plan_options else ""
         raise ValueError(f"kernel_options: the {kernel!r} kernel does not take {bad} there; it "
-                         f"takes {takes} ({sorted(set_by_method)} are the method's own "
-                         f"options{plan})")
+                         f"takes {takes} ({own} are the method's own options{plan})")
 
 
 def gram_kernel(meas: Measurement, grid: VolumeGrid, kernel, *, falloff, interp,
@@ -71,20 +71,15 @@ def gram_kernel(meas: Measurement, grid: VolumeGrid, kernel, *, falloff, interp,
     if isinstance(kernel, Kernel):
         return kernel
     opts = dict(kernel_options or {})
-    if kernel == "sampled":
-        _check_kernel_options(kernel, sampled_kernel, opts, ("falloff", "interp", "pair_chunk"),
-                              plan_options)
-        return sampled_kernel(meas.scan, meas.time, grid, falloff=falloff, interp=interp,
-                              pair_chunk=pair_chunk, windows=windows, **opts)
-    if kernel == "analytic":
-        _check_kernel_options(kernel, analytic_kernel, opts, ("falloff", "interp"), plan_options)
-        return analytic_kernel(meas.scan, meas.time, grid, falloff=falloff, interp=interp,
-                               **opts)
-    if kernel == "fitted":
-        _check_kernel_options(kernel, fitted_kernel, opts, ("falloff", "interp", "pair_chunk"),
-                              plan_options)
-        return fitted_kernel(meas.scan, meas.time, grid, falloff=falloff, interp=interp,
-                             pair_chunk=pair_chunk, **opts)
+    shared = {"falloff": falloff, "interp": interp}
+    makers = {"sampled": (sampled_kernel, {**shared, "pair_chunk": pair_chunk,
+                                           "windows": windows}),
+              "analytic": (analytic_kernel, shared),
+              "fitted": (fitted_kernel, {**shared, "pair_chunk": pair_chunk})}
+    if isinstance(kernel, str) and kernel in makers:
+        fn, set_by_method = makers[kernel]
+        _check_kernel_options(kernel, fn, opts, set_by_method, plan_options)
+        return fn(meas.scan, meas.time, grid, **set_by_method, **opts)
     raise ValueError(f"kernel: expected 'sampled', 'fitted', 'analytic' or a "
                      f"nlosjax.kernels.Kernel, got "
                      f"{kernel!r}")

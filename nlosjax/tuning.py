@@ -55,16 +55,31 @@ def hypergradient(solver, make_problem, theta, gt, *, mode: str = "implicit", x0
         ``"unrolled"`` differentiates through every iteration (``solve(..., unroll=True)``);
         ``"implicit"`` differentiates the fixed point of the proximal-gradient map (jaxopt's
         ``custom_fixed_point``), independent of the iteration count.
+
+    The loss and its gradient are compiled as one program, once per ``solver``,
+    ``make_problem`` (the same callable object) and ``mode``, and the shapes of ``θ``, ``gt``
+    and ``x0``: a tuning loop that calls it again with new weights reuses it.
     """
+    if mode not in ("implicit", "unrolled"):
+        raise ValueError(f"mode: expected 'implicit' or 'unrolled', got {mode!r}")
+    # weights as arrays: a Python float would be a static argument, compiled once per value
+    theta = jax.tree.map(jnp.asarray, theta)
+    return _hypergradient(solver, make_problem, theta, jnp.asarray(gt), mode,
+                          None if x0 is None else jnp.asarray(x0))
+
+
+@eqx.filter_jit
+def _hypergradient(solver, make_problem, theta, gt, mode, x0):
+    # Eagerly, the backward pass's linear solve and the prox-gradient map's derivative ran op
+    # by op: 6.6 s for the first call on a 6×6×4 problem and 1.0 s for each one after it,
+    # against 1.7 s and 0.01 s compiled as one program.
     if mode == "unrolled":
         def loss(th):
             return scale_invariant_error(solve(solver, make_problem(th), x0, unroll=True).value,
                                          gt)
-    elif mode == "implicit":
+    else:
         def loss(th):
             return scale_invariant_error(implicit_solve(solver, make_problem, th, x0), gt)
-    else:
-        raise ValueError(f"mode: expected 'implicit' or 'unrolled', got {mode!r}")
     return jax.value_and_grad(loss)(theta)
 
 

@@ -38,8 +38,7 @@ def test_scale_invariant_error():
 
 
 @pytest.mark.float64  # central differences (step 1e-5) of solutions converged to 1e-12
-# the unrolled case (13 s) runs with -m slow; the implicit one in the default suite
-@pytest.mark.parametrize("mode", [pytest.param("unrolled", marks=pytest.mark.slow), "implicit"])
+@pytest.mark.parametrize("mode", ["unrolled", "implicit"])
 def test_hypergradient_matches_finite_differences(mode):
     G, b, gt = _problem()
 
@@ -61,7 +60,6 @@ def test_hypergradient_matches_finite_differences(mode):
     np.testing.assert_allclose(float(g["l1"]), fd, rtol=2e-3, atol=1e-6)
 
 
-@pytest.mark.slow  # 16 s on 2 cores
 @pytest.mark.float64  # central differences with a 1e-8 step
 def test_unrolled_admm_gradient_for_tv_matches_finite_differences():
     G, b, gt = _problem()

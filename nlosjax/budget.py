@@ -124,15 +124,19 @@ def _fast_bp(p: _Problem, sizes: dict, shape) -> list:
                   "data"),
            _Array(f"depth evaluation ({vz}, {F}) and the volume",
                   2 * vz * F * it + 2 * vx * vy * vz * it, "volume")]
+    from .baselines.fastbp import frequencies_per_step
+
+    # the lateral temporaries hold one step of the loop over frequencies
+    Fs = frequencies_per_step(sizes["lateral"], (sx, sy), shape, sizes["lattice"], it, F)
     if sizes["lateral"] == "matmul":
         out += [_Array("lateral chirp matrices", 3 * F * (vx * sx + sy * vy) * it, "fixed"),
-                _Array(f"lateral products ({F}, {vx}, {vy}) complex",
-                       2 * F * (sx * vy + vx * vy) * it, "volume")]
+                _Array(f"lateral products ({Fs}, {vx}, {vy}) complex",
+                       2 * Fs * (sx * vy + vx * vy) * it, "volume")]
     else:
         px, py = sizes["lattice"]
         out += [_Array("lateral chirp spectra", 2 * F * (px + py) * it, "fixed"),
-                _Array(f"lateral FFT buffers ({F} frequencies, lattice {px} x {py}) complex",
-                       4 * F * (sx * py + px * vy) * it, "volume")]
+                _Array(f"lateral FFT buffers ({Fs} frequencies, lattice {px} x {py}) complex",
+                       4 * Fs * (sx * py + px * vy) * it, "volume")]
     return out
 
 

@@ -88,7 +88,7 @@ from ._lattice import confocal_lattice, grid_axes_np
 __all__ = ["fast_confocal_backproject", "fast_backprojection_applies", "FastBackprojector",
            "fast_backprojector", "fast_backprojection_sizes", "clear_plan_cache", "tensor_axes",
            "tensor_lattice", "fast_backproject_windows", "psf_windows",
-           "DEFAULT_OVERSAMPLE"]
+           "frequencies_per_step", "DEFAULT_OVERSAMPLE"]
 
 DEFAULT_OVERSAMPLE = 1.0
 LATERAL = ("auto", "matmul", "fft")
@@ -96,6 +96,9 @@ MATMUL_MAX = 160  # lateral="auto": dense products up to this many columns per a
 # fast_backproject_windows: one plan for the windows' union while its dense lateral operators
 # stay under this size (a 64² scan's kernel into 64³: 0.4–0.6 GB), a plan per window beyond
 WINDOWS_UNION_MAX_BYTES = 2**30
+#: _apply's loop over frequencies: the largest lateral temporary of one step stays under this
+CHUNK_BYTES = 2**26
+CHIRP_BLOCK = 2**20  # chirp phases computed per block on the host (float64 values)
 _TAPER = 12  # ladder nodes of the cos² taper at each end
 _R_FLOOR = 0.1  # r_ref >= this fraction of the largest half path in use
 _RATIO_TOL = 1e-3
@@ -333,18 +336,69 @@ def _spectrum(plan: FastBackprojector, data):
     return gh.T.reshape(gh.shape[-1], *plan.scan_shape)
 
 
-@jax.jit
-def _apply(plan: FastBackprojector, data):
+def frequencies_per_step(lateral: str, scan_shape, vox_shape, lattice, itemsize: int,
+                         frequencies: int) -> int:
+    """Frequencies per step of the backprojection's loop over them: as many as keep its
+    largest lateral temporary within :data:`CHUNK_BYTES` (all of them when they fit).
+
+    ``lateral``, ``scan_shape``, ``lattice`` and ``frequencies`` as
+    :func:`fast_backprojection_sizes` returns them; ``vox_shape`` the grid's shape;
+    ``itemsize`` the real dtype's (bytes)."""
+    (n_sx, _), (n_vx, n_vy) = scan_shape, tuple(vox_shape)[:2]
+    if lateral == "matmul":  # real (F, n_sx, n_vy) and (F, n_vx, n_vy) products
+        per = itemsize * max(n_sx * n_vy, n_vx * n_vy)
+    else:  # complex (F, n_sx, P_y) and (F, P_x, n_vy) transforms
+        per = 2 * itemsize * max(n_sx * lattice[1], lattice[0] * n_vy)
+    return int(max(1, min(frequencies, CHUNK_BYTES // per)))
+
+
+def _frequency_chunk(plan: FastBackprojector, F: int) -> int:
+    lattice = None if plan.lateral == "matmul" else (plan.lat_x[0].shape[1],
+                                                      plan.lat_y[0].shape[1])
+    return frequencies_per_step(plan.lateral, plan.scan_shape, plan.vox_shape, lattice,
+                                jnp.dtype(plan.q_ladder.dtype).itemsize, F)
+
+
+def _lateral_depth(plan: FastBackprojector, gh, lat_x, lat_y, depth):
+    """``Σ_k E[:, k] · (C_x[k] G[k] C_y[k]ᵀ)`` over the frequencies ``k`` of ``gh``, whose
+    lateral and depth operators are ``lat_x``, ``lat_y``, ``depth``: ``(n_z, n_vx·n_vy)``."""
+    part = dataclasses.replace(plan, lat_x=lat_x, lat_y=lat_y)
+    gr, gi = jnp.real(gh), jnp.imag(gh)
+    if plan.lateral == "matmul":
+        br, bi = _lateral_matmul(gr, gi, part)
+    else:
+        br, bi = _lateral_fft(gr, gi, part)
+    (er, ei), F = depth, gh.shape[0]
+    return er @ br.reshape(F, -1) - ei @ bi.reshape(F, -1)
+
+
+@functools.partial(jax.jit, static_argnames=("chunk",))
+def _apply(plan: FastBackprojector, data, chunk: int | None = None):
+    """The backprojection of ``data``, ``chunk`` frequencies per step (default
+    :func:`_frequency_chunk`; the sum is the same to rounding)."""
     n_vx, n_vy, n_vz = plan.vox_shape
     gh = _spectrum(plan, data)
     F = gh.shape[0]
-    gr, gi = jnp.real(gh), jnp.imag(gh)
-    if plan.lateral == "matmul":
-        br, bi = _lateral_matmul(gr, gi, plan)
+    C = _frequency_chunk(plan, F) if chunk is None else max(1, min(int(chunk), F))
+    if C >= F:
+        out = _lateral_depth(plan, gh, plan.lat_x, plan.lat_y, plan.depth)
     else:
-        br, bi = _lateral_fft(gr, gi, plan)
-    er, ei = plan.depth
-    out = er @ br.reshape(F, -1) - ei @ bi.reshape(F, -1)  # (n_z, n_vx * n_vy)
+        # a loop over chunks of frequencies: the lateral products of every frequency at
+        # once were 1.6 GB temporaries each for a PSF window of SU's kernel (255×255 voxels,
+        # 6076 frequencies; 10 GB resident, more system time in page faults than compute)
+        def chunk(start, size):
+            cut = functools.partial(jax.lax.dynamic_slice_in_dim, start_index=start,
+                                    slice_size=size)
+            return _lateral_depth(plan, cut(gh, axis=0),
+                                  tuple(cut(a, axis=0) for a in plan.lat_x),
+                                  tuple(cut(a, axis=0) for a in plan.lat_y),
+                                  tuple(cut(a, axis=1) for a in plan.depth))
+
+        n = F // C
+        out = jax.lax.fori_loop(0, n, lambda i, acc: acc + chunk(i * C, C),
+                                jnp.zeros((n_vz, n_vx * n_vy), gh.real.dtype))
+        if F > n * C:
+            out = out + chunk(n * C, F - n * C)
     out = out.reshape(n_vz, n_vx, n_vy).transpose(1, 2, 0)
     if plan.u_weight is not None:
         out = out * plan.u_weight[None, None, :]
@@ -553,12 +607,20 @@ def _build(xs, ys, z_w, t0, w, n_t, grid, falloff, interp, cosines, oversample, 
 
     def chirp(d2, keep=None):  # (F, ...) cos and sin of 2π k d2 / T, zero where not kept
         # in place and real: the complex temporaries took half of a union plan's 0.5 s of
-        # host time (the same values)
-        ph = np.multiply.outer(k, d2 / T)
-        np.mod(ph, 1.0, out=ph)
-        ph *= 2 * np.pi
-        ang = ph.astype(real)
-        c, s = np.cos(ang), np.sin(ang)
+        # host time (the same values); a few frequencies at a time, so the float64 phases
+        # never take the whole (F, ...) array (a PSF window's 6076 × 255 × 64: 0.8 GB)
+        x = d2 / T
+        c, s = np.empty((F,) + x.shape, real), np.empty((F,) + x.shape, real)
+        step = max(1, CHIRP_BLOCK // max(1, x.size))
+        for k0 in range(0, F, step):
+            ph = np.multiply.outer(k[k0:k0 + step], x)
+            # the phases are ≥ 0 (squared lags), where ``ph − ⌊ph⌋`` is ``ph mod 1`` exactly,
+            # and 5× faster than ``np.mod`` (11 against 2 ns a value)
+            ph -= np.floor(ph)
+            ph *= 2 * np.pi
+            ang = ph.astype(real)
+            np.cos(ang, out=c[k0:k0 + step])
+            np.sin(ang, out=s[k0:k0 + step])
         if keep is not None:
             c *= keep
             s *= keep
@@ -567,7 +629,8 @@ def _build(xs, ys, z_w, t0, w, n_t, grid, falloff, interp, cosines, oversample, 
     steps = ((1, 1), (1, 1))
     if lateral == "matmul":
         cxr, cxi = chirp(dx2, keep_x[None])
-        cyr, cyi = (np.swapaxes(a, 1, 2) for a in chirp(dy2, keep_y[None]))  # (F, n_sy, n_vy)
+        # (F, n_sy, n_vy) made contiguous: a transposed view cost a strided copy of each
+        cyr, cyi = chirp(np.ascontiguousarray(dy2.T), np.ascontiguousarray(keep_y.T)[None])
         lat_x = tuple(jnp.asarray(a, dt) for a in (cxr, cxi, cxr + cxi))
         lat_y = tuple(jnp.asarray(a, dt) for a in (cyr, cyi, cyr + cyi))
         mem = (cxr.size + cyr.size) * 3 * dt.itemsize

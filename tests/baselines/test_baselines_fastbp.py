@@ -99,6 +99,33 @@ def test_voxel_lattices(random_meas, name, lateral):
     assert rel(fast_confocal_backproject(m, grid, lateral=lateral), exact) < 0.01
 
 
+@pytest.mark.parametrize("lateral", ["matmul", "fft"])
+def test_frequency_chunks(random_meas, lateral):
+    """The loop over chunks of frequencies (PSF windows' memory bound; a remainder chunk
+    included) sums to the one-shot products, and ``t0``'s gradient passes through it."""
+    import jax
+
+    from nlosjax.baselines import fastbp
+
+    m = random_meas["gauss"]
+    plan = fast_backprojector(m.scan, TIME, GRID, lateral=lateral, cache=False)
+    data = jnp.asarray(m.data, jnp.float32)
+    F = plan.stats["frequencies"]
+    assert fastbp._frequency_chunk(plan, F) == F  # a small plan needs no loop
+    whole = np.asarray(fastbp._apply(plan, data, chunk=F))
+    chunk = F // 3 - 1  # three full steps and a remainder
+    parts = np.asarray(fastbp._apply(plan, data, chunk=chunk))
+    assert F % chunk
+    np.testing.assert_allclose(parts, whole, atol=2e-5 * np.abs(whole).max())
+
+    def focus(t0, c):
+        return jnp.sum(fastbp._apply(plan.with_t0(t0), data, chunk=c) ** 2)
+
+    t0 = jnp.asarray(0.003, jnp.float32)
+    g_whole, g_parts = (float(jax.grad(focus)(t0, c)) for c in (F, chunk))
+    assert g_whole != 0.0 and abs(g_parts - g_whole) <= 1e-3 * abs(g_whole)
+
+
 def test_flipped_and_y_major_order(random_meas):
     """Scan points listed with decreasing x and y (still a grid): same backprojection."""
     m = random_meas["uniform"]

@@ -64,7 +64,9 @@ so the default ``oversample=1`` meets the 1 % target with a margin of 20×; zero
 converges only like the square root of the ladder step. The first call also builds the plan and
 compiles: 0.4–3 s, i.e. 1–6× faster than the exact operator once, then 17–22× per call (plans
 are cached, :func:`clear_plan_cache`). Memory: the chirp matrices, ``3·F·n·m`` reals per axis
-(``F = L/2 + 1`` frequencies; 50 MB here), and the ``(F, n_x, n_y)`` spectra.
+(``F = L/2 + 1`` frequencies; 50 MB here), and the ``(F, n_x, n_y)`` lateral products of as many
+frequencies at a time as keep each within 64 MB (:func:`frequencies_per_step`: all of them here;
+a kernel PSF window of 255×255 voxels with 6076 frequencies takes them 258 at a time).
 """
 
 from __future__ import annotations

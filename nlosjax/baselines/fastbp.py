@@ -284,18 +284,18 @@ def _ladder_values(plan: FastBackprojector, data):
     return jnp.where(ok[None, :], jnp.take(data, jnp.clip(k, 0, plan.n_bins - 1), axis=-1), 0.0)
 
 
-def _cmatmul(ar, ai, c):
-    """``(a_r + i a_i) @ (c_r + i c_i)`` with three real products; ``c = (c_r, c_i, c_r + c_i)``."""
-    cr, ci, cs = c
-    p1 = ar @ cr
-    p2 = ai @ ci
-    p3 = (ar + ai) @ cs
-    return p1 - p2, p3 - p1 - p2
-
-
 def _lateral_matmul(gr, gi, plan):
-    # y: T[k] = G[k] @ Cy[k]^T (lat_y is stored transposed), x: B[k] = Cx[k] @ T[k]
-    tr, ti = _cmatmul(gr, gi, plan.lat_y)
+    # y: T[k] = G[k] @ Cy[k]^T, x: B[k] = Cx[k] @ T[k]; complex products as three real ones,
+    # with (c_r, c_i, c_r + c_i) stored; both axes' operators are (F, n_vox, n_scan), so one
+    # array serves both where their lags agree, and the y product contracts Cy's last axis
+    def right_t(a, c):  # a[k] @ c[k]ᵀ
+        return jnp.einsum("fab,fvb->fav", a, c)
+
+    cyr, cyi, cys = plan.lat_y
+    q1 = right_t(gr, cyr)
+    q2 = right_t(gi, cyi)
+    q3 = right_t(gr + gi, cys)
+    tr, ti = q1 - q2, q3 - q1 - q2
     cxr, cxi, cxs = plan.lat_x
     p1 = cxr @ tr
     p2 = cxi @ ti
@@ -631,11 +631,16 @@ def _build(xs, ys, z_w, t0, w, n_t, grid, falloff, interp, cosines, oversample, 
     steps = ((1, 1), (1, 1))
     if lateral == "matmul":
         cxr, cxi = chirp(dx2, keep_x[None])
-        # (F, n_sy, n_vy) made contiguous: a transposed view cost a strided copy of each
-        cyr, cyi = chirp(np.ascontiguousarray(dy2.T), np.ascontiguousarray(keep_y.T)[None])
         lat_x = tuple(jnp.asarray(a, dt) for a in (cxr, cxi, cxr + cxi))
-        lat_y = tuple(jnp.asarray(a, dt) for a in (cyr, cyi, cyr + cyi))
-        mem = (cxr.size + cyr.size) * 3 * dt.itemsize
+        mem = cxr.size * 3 * dt.itemsize
+        if np.array_equal(dx2, dy2):
+            # a square scan and window centred alike: the y operators are the x ones
+            # (computed and held once: SU's 128³ grid and six of its nine kernel PSF windows)
+            lat_y = lat_x
+        else:
+            cyr, cyi = chirp(dy2, keep_y[None])  # (F, n_vy, n_sy), as lat_x
+            lat_y = tuple(jnp.asarray(a, dt) for a in (cyr, cyi, cyr + cyi))
+            mem += cyr.size * 3 * dt.itemsize
     else:
         axes, lat = fl
         hats = []
@@ -766,7 +771,8 @@ def _host_windows(plan: FastBackprojector, datas, offsets, shape, it):
     real = np.dtype(plan.q_ladder.dtype)
     cplx = np.result_type(real, np.complex64)
     cx = (np.asarray(plan.lat_x[0]) + 1j * np.asarray(plan.lat_x[1])).astype(cplx)
-    cy = (np.asarray(plan.lat_y[0]) + 1j * np.asarray(plan.lat_y[1])).astype(cplx)
+    cy = cx if plan.lat_y is plan.lat_x else (
+        np.asarray(plan.lat_y[0]) + 1j * np.asarray(plan.lat_y[1])).astype(cplx)
     # zero depth rows before the union's first layer, as in the device route
     er, ei = (np.concatenate([np.zeros((kz, a.shape[1]), real), np.asarray(a)])
               for a in plan.depth)
@@ -775,7 +781,7 @@ def _host_windows(plan: FastBackprojector, datas, offsets, shape, it):
     for j in it:
         gh = np.asarray(_window_spectrum(plan, jnp.asarray(datas[j], real)))
         ox, oy, oz = (int(o) for o in offsets[j])
-        t = gh @ cy[:, :, oy:oy + ky]  # (F, n_sx, ky)
+        t = gh @ cy[:, oy:oy + ky, :].transpose(0, 2, 1)  # (F, n_sx, ky)
         b = (cx[:, ox:ox + kx, :] @ t).reshape(F, kx * ky)
         vals = er[oz:oz + kz] @ np.ascontiguousarray(b.real) - \
             ei[oz:oz + kz] @ np.ascontiguousarray(b.imag)
@@ -833,7 +839,7 @@ def _own_window(scan, time, lo, shape, h, first, data, interp, oversample, dtype
 def _apply_window(plan: FastBackprojector, depth, data, offset, shape):
     kx, ky, kz = shape
     lat_x = tuple(jax.lax.dynamic_slice_in_dim(a, offset[0], kx, axis=1) for a in plan.lat_x)
-    lat_y = tuple(jax.lax.dynamic_slice_in_dim(a, offset[1], ky, axis=2) for a in plan.lat_y)
+    lat_y = tuple(jax.lax.dynamic_slice_in_dim(a, offset[1], ky, axis=1) for a in plan.lat_y)
     dep = tuple(jax.lax.dynamic_slice_in_dim(a, offset[2], kz, axis=0) for a in depth)
     window = dataclasses.replace(plan, lat_x=lat_x, lat_y=lat_y, depth=dep, vox_shape=shape)
     return _apply(window, data)

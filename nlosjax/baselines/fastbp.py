@@ -284,23 +284,20 @@ def _ladder_values(plan: FastBackprojector, data):
     return jnp.where(ok[None, :], jnp.take(data, jnp.clip(k, 0, plan.n_bins - 1), axis=-1), 0.0)
 
 
-def _lateral_matmul(gr, gi, plan):
-    # y: T[k] = G[k] @ Cy[k]^T, x: B[k] = Cx[k] @ T[k]; complex products as three real ones,
-    # with (c_r, c_i, c_r + c_i) stored; both axes' operators are (F, n_vox, n_scan), so one
-    # array serves both where their lags agree, and the y product contracts Cy's last axis
-    def right_t(a, c):  # a[k] @ c[k]ᵀ
-        return jnp.einsum("fab,fvb->fav", a, c)
-
-    cyr, cyi, cys = plan.lat_y
-    q1 = right_t(gr, cyr)
-    q2 = right_t(gi, cyi)
-    q3 = right_t(gr + gi, cys)
-    tr, ti = q1 - q2, q3 - q1 - q2
-    cxr, cxi, cxs = plan.lat_x
-    p1 = cxr @ tr
-    p2 = cxi @ ti
-    p3 = cxs @ (tr + ti)
+def _three_products(prod, ar, ai, c):
+    """``prod(a_r + i a_i, c_r + i c_i)`` of a bilinear real ``prod`` with three real products;
+    ``c = (c_r, c_i, c_r + c_i)``."""
+    cr, ci, cs = c
+    p1, p2, p3 = prod(ar, cr), prod(ai, ci), prod(ar + ai, cs)
     return p1 - p2, p3 - p1 - p2
+
+
+def _lateral_matmul(gr, gi, plan):
+    # y: T[k] = G[k] @ Cy[k]ᵀ, x: B[k] = Cx[k] @ T[k]; both axes' operators are
+    # (F, n_vox, n_scan), so one array serves both where their lags agree, and the y product
+    # contracts Cy's last axis
+    tr, ti = _three_products(lambda a, c: jnp.einsum("fab,fvb->fav", a, c), gr, gi, plan.lat_y)
+    return _three_products(lambda a, c: c @ a, tr, ti, plan.lat_x)
 
 
 def _fft_axis(x, chirp_hat, axis, n_in, step_in, n_out, step_out):
@@ -388,7 +385,7 @@ def _apply(plan: FastBackprojector, data, chunk: int | None = None):
         # a loop over chunks of frequencies: the lateral products of every frequency at
         # once were 1.6 GB temporaries each for a PSF window of SU's kernel (255×255 voxels,
         # 6076 frequencies; 10 GB resident, more system time in page faults than compute)
-        def chunk(start, size):
+        def frequencies(start, size):
             cut = functools.partial(jax.lax.dynamic_slice_in_dim, start_index=start,
                                     slice_size=size)
             return _lateral_depth(plan, cut(gh, axis=0),
@@ -397,10 +394,10 @@ def _apply(plan: FastBackprojector, data, chunk: int | None = None):
                                   tuple(cut(a, axis=1) for a in plan.depth))
 
         n = F // C
-        out = jax.lax.fori_loop(0, n, lambda i, acc: acc + chunk(i * C, C),
+        out = jax.lax.fori_loop(0, n, lambda i, acc: acc + frequencies(i * C, C),
                                 jnp.zeros((n_vz, n_vx * n_vy), gh.real.dtype))
         if F > n * C:
-            out = out + chunk(n * C, F - n * C)
+            out = out + frequencies(n * C, F - n * C)
     out = out.reshape(n_vz, n_vx, n_vy).transpose(1, 2, 0)
     if plan.u_weight is not None:
         out = out * plan.u_weight[None, None, :]
